@@ -1,0 +1,146 @@
+"""The entry point: ``python -m pipeline [overrides]``.
+
+Composes the Hydra config, builds the graph, runs it (or prints the plan with
+``dry_run=true``), then writes the run folder: ``run.json``, the exports of the stages that
+ran and ``metrics.json``.  Errors become one paragraph naming the task and its input; the
+traceback goes to ``error.log`` in the run folder.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+import traceback
+from pathlib import Path
+
+from pipeline.explain import format_table, plan_table
+from pipeline.graph import GraphBuilder, PlanError, build_graph
+from pipeline.runner import TaskFailed, run_graph
+from pipeline.store import Store
+
+log = logging.getLogger("pipeline")
+
+
+class RunError(Exception):
+    """A run could not complete; the message is meant for the user."""
+
+
+def write_json(path: Path, data) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=False, allow_nan=True, default=str))
+    tmp.replace(path)
+
+
+def collect_exports(g: GraphBuilder, store: Store, run_dir: Path) -> tuple[dict, dict]:
+    """Write every export and merge every Metrics artifact; returns (exports, metrics)."""
+    from tasks.artifacts import Metrics
+
+    exports: dict[str, str] = {}
+    metrics: dict[str, float] = {}
+    for key, node in g.nodes.items():
+        if node.exports is None:
+            continue
+        artifact = store.read(key)
+        if isinstance(artifact, Metrics):
+            metrics.update(artifact.values)
+        written = node.exports(artifact, run_dir) or {}
+        for name, rel in written.items():
+            if name in exports and exports[name] != rel:
+                raise RunError(f"two tasks export {name!r}: {exports[name]} and {rel}")
+            exports[name] = str(rel)
+    return exports, metrics
+
+
+def run(config: dict, run_dir: Path) -> dict:
+    """Run the configured pipeline; returns the manifest written to ``run.json``."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    store = Store(config["cache"]["root"])
+    try:
+        g = build_graph(config)
+    except PlanError as exc:
+        raise RunError(f"Cannot build the task graph: {exc}") from exc
+    plan_seconds = time.perf_counter() - t0
+    log.info("planned %d tasks in %.2f s (cache: %s)", len(g.nodes), plan_seconds, store.url)
+
+    if config.get("dry_run"):
+        rows = plan_table(g, store)
+        print(format_table(rows))
+        manifest = {"dry_run": True, "tasks": rows, "config": config}
+        write_json(run_dir / "plan.json", manifest)
+        return manifest
+
+    manifest = {"tasks": [], "exports": {}, "config": config}
+    failure = None
+    try:
+        records = run_graph(g, store, config.get("cluster", {}))
+    except TaskFailed as exc:
+        failure = exc
+        records = {}
+    for key, node in g.nodes.items():
+        rec = records.get(key)
+        entry = {"name": node.label, "task": node.name, "stage": node.stage, "key": key}
+        if rec is not None:
+            entry.update(status=rec["status"], seconds=round(rec["seconds"], 4))
+        elif store.exists(key):
+            entry.update(status="cached", seconds=0.0)
+        else:
+            entry.update(
+                status="failed" if failure and failure.key == key else "not run", seconds=0.0
+            )
+        manifest["tasks"].append(entry)
+    if failure is not None:
+        (run_dir / "error.log").write_text(failure.tb)
+        manifest["error"] = failure.paragraph()
+        write_json(run_dir / "run.json", manifest)
+        raise RunError(failure.paragraph())
+
+    exports, metrics = collect_exports(g, store, run_dir)
+    if metrics:
+        write_json(run_dir / "metrics.json", dict(sorted(metrics.items())))
+        exports["metrics"] = "metrics.json"
+    manifest["exports"] = exports
+    manifest["seconds"] = round(time.perf_counter() - t0, 3)
+    write_json(run_dir / "run.json", manifest)
+    n_computed = sum(t["status"] == "computed" for t in manifest["tasks"])
+    log.info(
+        "%d tasks (%d computed, %d cached) in %.1f s; run folder: %s",
+        len(manifest["tasks"]),
+        n_computed,
+        len(manifest["tasks"]) - n_computed,
+        manifest["seconds"],
+        run_dir,
+    )
+    return manifest
+
+
+def _hydra_main() -> None:
+    import hydra
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import DictConfig, OmegaConf
+
+    from pipeline.config import register
+
+    register()
+
+    @hydra.main(version_base="1.3", config_path="pkg://conf", config_name="config")
+    def main(cfg: DictConfig) -> None:
+        config = OmegaConf.to_container(cfg, resolve=True)
+        run_dir = Path(HydraConfig.get().runtime.output_dir)
+        try:
+            run(config, run_dir)
+        except RunError as exc:
+            log.error("%s", exc)
+            sys.exit(1)
+        except KeyboardInterrupt:
+            log.error("interrupted; completed results stay in the cache, re-run to resume")
+            sys.exit(130)
+        except Exception:  # a bug in the engine: keep the traceback but say where it is
+            (run_dir / "error.log").write_text(traceback.format_exc())
+            log.error("internal error; traceback in %s", run_dir / "error.log")
+            raise
+
+    main()

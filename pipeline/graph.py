@@ -1,0 +1,173 @@
+"""Building the task graph from the configuration.
+
+Each stage's chosen implementation names a *planner* (``impl: "tasks.sfm:plan_colmap"``):
+a function ``plan(cfg: dict, g: GraphBuilder) -> dict`` that declares its tasks with
+:meth:`GraphBuilder.task` and returns its outputs (nodes or lists of nodes) for later stages,
+which ask for them with :meth:`GraphBuilder.stage`.  Planners only declare; the engine
+computes keys, schedules, caches and exports.  Work that is per view is declared as one task
+per view, so it is cached and parallelised per view.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pipeline.keys import canonical, file_hash, make_key
+
+
+class PlanError(Exception):
+    """The configuration does not describe a valid graph."""
+
+
+@dataclass(frozen=True, eq=False)
+class Node:
+    """One task: a pure function applied to its params, upstream results and files."""
+
+    name: str  # task name, e.g. "sfm.extract"
+    label: str  # unique readable label in this run, e.g. "sfm.extract[view_003]"
+    fn: Callable
+    version: str
+    params: dict
+    inputs: dict  # input name -> Node | list[Node]
+    files: dict  # input name -> path (content-hashed into the key)
+    key: str
+    exports: Callable | None = None  # exports(artifact, run_dir: Path) -> {name: relpath}
+    stage: str = ""
+    describes: str = ""  # what the task reads, for error messages (file paths, views)
+
+    def upstream(self) -> list[Node]:
+        out = []
+        for v in self.inputs.values():
+            out.extend(v if isinstance(v, list) else [v])
+        return out
+
+    def input_keys(self) -> dict:
+        return {
+            k: ([n.key for n in v] if isinstance(v, list) else v.key)
+            for k, v in self.inputs.items()
+        }
+
+
+def load_object(path: str):
+    """Import ``"package.module:attribute"``."""
+    module, _, attr = path.partition(":")
+    if not module or not attr:
+        raise PlanError(f"impl {path!r} must look like 'package.module:function'")
+    try:
+        obj = importlib.import_module(module)
+    except ImportError as exc:
+        raise PlanError(f"impl {path!r}: cannot import {module!r} ({exc})") from exc
+    try:
+        return getattr(obj, attr)
+    except AttributeError as exc:
+        raise PlanError(f"impl {path!r}: {module} has no {attr!r}") from exc
+
+
+@dataclass
+class GraphBuilder:
+    """Collects the nodes declared by the planners of one run."""
+
+    config: dict  # the whole resolved config (plain data)
+    nodes: dict = field(default_factory=dict)  # key -> Node, in declaration order
+    labels: dict = field(default_factory=dict)  # label -> key
+    _outputs: dict = field(default_factory=dict)
+    _planning: list = field(default_factory=list)
+    _current_stage: str = ""
+
+    # -- used by planners ----------------------------------------------------------------
+    def stage(self, name: str) -> dict:
+        """Outputs of stage ``name``, planning it first if needed."""
+        if name in self._outputs:
+            return self._outputs[name]
+        if name in self._planning:
+            cycle = " -> ".join([*self._planning, name])
+            raise PlanError(f"stage dependency cycle: {cycle}")
+        section = self.config.get(name)
+        if not isinstance(section, dict) or not section.get("impl"):
+            raise PlanError(
+                f"stage {name!r} is needed by {self._planning[-1] if self._planning else 'the run'}"
+                f" but is not configured (set {name}=<option>)"
+            )
+        planner = load_object(section["impl"])
+        self._planning.append(name)
+        outer, self._current_stage = self._current_stage, name
+        try:
+            params = {k: v for k, v in section.items() if k != "impl"}
+            out = planner(params, self) or {}
+        finally:
+            self._planning.pop()
+            self._current_stage = outer
+        self._outputs[name] = out
+        return out
+
+    def task(
+        self,
+        fn: Callable,
+        *,
+        name: str,
+        version: str,
+        params: dict | None = None,
+        inputs: dict | None = None,
+        files: dict | None = None,
+        label: str | None = None,
+        exports: Callable | None = None,
+        describes: str = "",
+    ) -> Node:
+        """Declare a task; returns its node (the same node if declared twice)."""
+        params = canonical(dict(params or {}))
+        inputs = dict(inputs or {})
+        files = {k: str(Path(v)) for k, v in (files or {}).items()}
+        for k, v in inputs.items():
+            items = v if isinstance(v, list) else [v]
+            if not all(isinstance(n, Node) for n in items):
+                raise PlanError(f"{name}: input {k!r} must be a Node or a list of Nodes")
+        file_hashes = {}
+        for k, path in files.items():
+            try:
+                file_hashes[k] = file_hash(path)
+            except OSError as exc:
+                raise PlanError(f"{name}: cannot read input file {path} ({exc.strerror})") from exc
+        input_keys = {
+            k: ([n.key for n in v] if isinstance(v, list) else v.key) for k, v in inputs.items()
+        }
+        key = make_key(name, version, params, input_keys, file_hashes)
+        if key in self.nodes:
+            return self.nodes[key]
+        label = label or name
+        if label in self.labels and self.labels[label] != key:
+            raise PlanError(f"two different tasks share the label {label!r}")
+        node = Node(
+            name=name,
+            label=label,
+            fn=fn,
+            version=str(version),
+            params=params,
+            inputs=inputs,
+            files=files,
+            key=key,
+            exports=exports,
+            stage=self._current_stage,
+            describes=describes or ", ".join(files.values()),
+        )
+        self.nodes[key] = node
+        self.labels[label] = key
+        return node
+
+    # -- used by the engine --------------------------------------------------------------
+    def plan_all(self) -> None:
+        """Plan every configured stage (sections of the config that have an ``impl``)."""
+        for name, section in self.config.items():
+            if isinstance(section, dict) and section.get("impl"):
+                self.stage(name)
+
+    def file_hashes(self, node: Node) -> dict:
+        return {k: file_hash(p) for k, p in node.files.items()}
+
+
+def build_graph(config: dict) -> GraphBuilder:
+    g = GraphBuilder(config=config)
+    g.plan_all()
+    return g

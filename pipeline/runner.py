@@ -1,0 +1,249 @@
+"""Running a planned graph with Dask, through the cache.
+
+The Dask graph has one task per node and its Dask key *is* the node's cache key, so
+identical sub-graphs collapse into one task.  Results travel through the store, not through
+Dask's memory: a task returns a small record, and its successors read what they need from
+the store.  That way the same graph runs on threads, processes or a ``dask.distributed``
+cluster whose workers share the cache root.
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+
+from pipeline.graph import GraphBuilder, Node
+from pipeline.store import Store
+
+log = logging.getLogger("pipeline")
+
+
+class TaskFailed(Exception):
+    """A task raised; carries what a person needs to fix it (picklable for distributed)."""
+
+    def __init__(
+        self, label: str, key: str, describes: str, problem: str, user_error: bool, tb: str
+    ):
+        super().__init__(label, key, describes, problem, user_error, tb)
+        self.label, self.key, self.describes = label, key, describes
+        self.problem, self.user_error, self.tb = problem, user_error, tb
+
+    def __str__(self) -> str:
+        return self.paragraph()
+
+    def paragraph(self) -> str:
+        where = f" Input: {self.describes}." if self.describes else ""
+        advice = (
+            "Fix the input and run the same command again"
+            if self.user_error
+            else "This looks like a bug or an unsupported input; the traceback is in error.log"
+        )
+        return (
+            f"Task {self.label} ({self.key}) failed.{where} Problem: {self.problem} "
+            f"Results already in the cache are kept. {advice}."
+        )
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """What a worker needs to run one node (picklable; no Node graph inside)."""
+
+    key: str
+    name: str
+    label: str
+    fn: object
+    version: str
+    params: dict
+    inputs: dict  # name -> key | [keys]
+    files: dict  # name -> path
+    describes: str
+    store_url: str
+    index_entry: dict
+
+
+_stores: dict[str, Store] = {}
+_stores_lock = threading.Lock()
+
+
+def _store(url: str) -> Store:
+    with _stores_lock:
+        if url not in _stores:
+            _stores[url] = Store(url)
+        return _stores[url]
+
+
+def _ensure_logging() -> None:
+    # Worker processes (multiprocessing, distributed) start without handlers.
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s] %(message)s")
+
+
+def _progress_fn(label: str):
+    last = [0.0]
+
+    def progress(message: str) -> None:
+        now = time.monotonic()
+        if now - last[0] >= 1.0:
+            last[0] = now
+            log.info("  %s: %s", label, message)
+
+    return progress
+
+
+def execute(spec: TaskSpec, *_upstream_records) -> dict:
+    """Run one task unless its result is in the store; return its record."""
+    _ensure_logging()
+    store = _store(spec.store_url)
+    if store.exists(spec.key):
+        log.info("cache hit %s", spec.key)
+        return {"key": spec.key, "status": "cached", "seconds": 0.0}
+    log.info("computing %s", spec.key)
+    t0 = time.perf_counter()
+    try:
+        kwargs = {}
+        for name, ref in spec.inputs.items():
+            kwargs[name] = (
+                [store.read(k) for k in ref] if isinstance(ref, list) else store.read(ref)
+            )
+        kwargs.update(spec.files)
+        fn = spec.fn
+        try:
+            accepts_progress = "progress" in inspect.signature(fn).parameters
+        except (TypeError, ValueError):
+            accepts_progress = False
+        if accepts_progress:
+            kwargs["progress"] = _progress_fn(spec.label)
+        artifact = fn(spec.params, **kwargs)
+        seconds = time.perf_counter() - t0
+        store.write(spec.key, artifact, {"label": spec.label, "seconds": seconds})
+    except TaskFailed:
+        raise
+    except Exception as exc:
+        from tasks.artifacts import InputError
+
+        problem = str(exc) or type(exc).__name__
+        if not isinstance(exc, InputError):
+            problem = f"{type(exc).__name__}: {problem}"
+        raise TaskFailed(
+            spec.label,
+            spec.key,
+            spec.describes,
+            problem,
+            isinstance(exc, InputError),
+            traceback.format_exc(),
+        ) from None
+    store.record_index(spec.name, spec.label, spec.index_entry)
+    log.info("done %s in %.2f s", spec.label, seconds)
+    return {"key": spec.key, "status": "computed", "seconds": seconds}
+
+
+def index_entry(node: Node, g: GraphBuilder) -> dict:
+    return {
+        "key": node.key,
+        "version": node.version,
+        "params": node.params,
+        "inputs": node.input_keys(),
+        "input_labels": {u.key: u.label for u in node.upstream()},
+        "files": g.file_hashes(node),
+        "file_paths": node.files,
+    }
+
+
+def specs(g: GraphBuilder, store: Store) -> dict[str, TaskSpec]:
+    out = {}
+    for key, node in g.nodes.items():
+        out[key] = TaskSpec(
+            key=key,
+            name=node.name,
+            label=node.label,
+            fn=node.fn,
+            version=node.version,
+            params=node.params,
+            inputs=node.input_keys(),
+            files=node.files,
+            describes=node.describes,
+            store_url=store.url,
+            index_entry=index_entry(node, g),
+        )
+    return out
+
+
+def dask_graph(g: GraphBuilder, store: Store) -> dict:
+    sp = specs(g, store)
+    return {
+        key: (execute, sp[key], *[u.key for u in node.upstream()]) for key, node in g.nodes.items()
+    }
+
+
+def run_graph(g: GraphBuilder, store: Store, cluster: dict) -> dict[str, dict]:
+    """Execute every node; return records by key.  Raises TaskFailed on the first failure."""
+    dsk = dask_graph(g, store)
+    keys = list(g.nodes)
+    total = len(keys)
+    if not keys:
+        return {}
+    kind = cluster.get("kind", "threads")
+    records: dict[str, dict] = {}
+    if kind in ("threads", "processes", "sync"):
+        from dask.callbacks import Callback
+
+        done = [0]
+
+        class _Progress(Callback):
+            def _posttask(self, key, result, dsk_, state, worker_id):
+                done[0] += 1
+                if result and result.get("status") == "computed":
+                    log.info("[%d/%d tasks] %s computed", done[0], total, g.nodes[key].label)
+
+        workers = cluster.get("workers")
+        with _Progress():
+            if kind == "threads":
+                import dask.threaded
+
+                results = dask.threaded.get(dsk, keys, num_workers=workers)
+            elif kind == "processes":
+                import dask.multiprocessing
+
+                results = dask.multiprocessing.get(dsk, keys, num_workers=workers)
+            else:
+                import dask.local
+
+                results = dask.local.get_sync(dsk, keys)
+        records = dict(zip(keys, results))
+    elif kind == "distributed":
+        records = _run_distributed(dsk, keys, cluster)
+    else:
+        raise ValueError(f"cluster.kind={kind!r}: expected threads, processes, sync or distributed")
+    return records
+
+
+def _run_distributed(dsk: dict, keys: list, cluster: dict) -> dict[str, dict]:
+    from distributed import Client, LocalCluster, as_completed
+
+    address = cluster.get("address")
+    local = None
+    if address:
+        client = Client(address)
+    else:
+        local = LocalCluster(
+            n_workers=cluster.get("workers") or 2,
+            threads_per_worker=cluster.get("threads_per_worker") or 1,
+            processes=True,
+            dashboard_address=None,
+        )
+        client = Client(local)
+    try:
+        futures = client.get(dsk, keys, sync=False)
+        by_future = dict(zip(futures, keys))
+        records = {}
+        for fut in as_completed(futures):
+            records[by_future[fut]] = fut.result()  # re-raises TaskFailed
+        return records
+    finally:
+        client.close()
+        if local is not None:
+            local.close()

@@ -1,0 +1,109 @@
+"""Typed artifacts: what tasks take and return.
+
+An artifact is a dataclass deriving from :class:`Artifact`.  Its fields are either numpy
+arrays (stored by the engine as Zarr arrays) or plain JSON data: str, int, float, bool,
+None, and lists / dicts of those (stored as Zarr attributes).  Nothing else: the engine
+refuses other types so that every result can be stored, reloaded and hashed the same way
+on a laptop and on a cluster.
+
+Shapes and units are in each field's comment; frames and pixel conventions are those of
+:mod:`tasks.geometry`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def _empty(*shape, dtype=np.float64):
+    return field(default_factory=lambda: np.zeros(shape, dtype=dtype))
+
+
+@dataclass
+class Artifact:
+    """Base class of every task result."""
+
+
+class InputError(Exception):
+    """Bad input a user can fix; the message names the file (or value) and the problem."""
+
+
+@dataclass
+class DatasetMeta(Artifact):
+    """What a dataset says about its views before any reconstruction.
+
+    Arrays are indexed by view in the order of ``names``.  Unknown values are NaN.
+    """
+
+    names: list  # [N] view names (file stems, e.g. "templeR0001")
+    width: list  # [N] image width in pixels, or None where unknown before ingest
+    height: list  # [N] image height in pixels
+    camera_group: list  # [N] views sharing intrinsics have the same group name
+    K: np.ndarray = _empty(0, 3, 3)  # (N, 3, 3) known intrinsics (our convention) or NaN
+    cam_from_world: np.ndarray = _empty(0, 3, 4)  # (N, 3, 4) known poses or NaN
+    calibration_fixed: bool = False  # True: K is trusted and held fixed in bundle adjustment
+    poses_known: bool = False  # True: cam_from_world is given for every view
+    metric: bool = False  # True: known poses / calibration are in metres
+    # Ground truth (synthetic scenes); empty when absent.
+    gt_vertices: np.ndarray = _empty(0, 3)  # (V, 3) metres, world frame
+    gt_faces: np.ndarray = _empty(0, 3, dtype=np.int32)  # (F, 3)
+    gt_face_object: np.ndarray = _empty(0, dtype=np.int16)  # (F,) index into gt_objects, -1: room
+    gt_objects: list = field(default_factory=list)  # [{"name", "dims_m", "area_m2", "volume_m3", ...}]
+    scene_extent_m: float | None = None  # diagonal of the ground-truth scene's bounding box
+    roi_min: list | None = None  # optional region of interest, world frame
+    roi_max: list | None = None
+    source: str = ""  # human-readable description (folder path or "built-in indoor scene")
+
+
+@dataclass
+class ImageArtifact(Artifact):
+    """One decoded, validated image (``ingest``)."""
+
+    name: str
+    source: str  # file path or "render:<key>"
+    ok: bool  # False: unusable, ``problem`` says why; rgb is then empty
+    problem: str = ""
+    rgb: np.ndarray = _empty(0, 0, 3, dtype=np.uint8)  # (H, W, 3) uint8, sRGB
+    camera_group: str = "default"
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in pixels."""
+        return int(self.rgb.shape[1]), int(self.rgb.shape[0])
+
+
+@dataclass
+class SparseModel(Artifact):
+    """A sparse reconstruction (``sfm``), arrays indexed by view in dataset order.
+
+    ``registered[i]`` is False for views that are not in the model; their pose is NaN.
+    Observation ``j`` says that point ``obs_point[j]`` is seen in view ``obs_view[j]`` at
+    pixel ``obs_uv[j]`` (our pixel convention).
+    """
+
+    names: list  # [N]
+    width: list  # [N]
+    height: list  # [N]
+    registered: np.ndarray = _empty(0, dtype=bool)  # (N,)
+    K: np.ndarray = _empty(0, 3, 3)  # (N, 3, 3), our convention
+    dist: np.ndarray = _empty(0, 4)  # (N, 4) OpenCV k1, k2, p1, p2 (zeros for a pinhole)
+    cam_from_world: np.ndarray = _empty(0, 3, 4)  # (N, 3, 4)
+    points_xyz: np.ndarray = _empty(0, 3)  # (P, 3) world frame
+    points_rgb: np.ndarray = _empty(0, 3, dtype=np.uint8)  # (P, 3)
+    points_error_px: np.ndarray = _empty(0)  # (P,) mean reprojection error
+    obs_view: np.ndarray = _empty(0, dtype=np.int32)  # (M,)
+    obs_point: np.ndarray = _empty(0, dtype=np.int32)  # (M,)
+    obs_uv: np.ndarray = _empty(0, 2)  # (M, 2)
+    metric: bool = False  # True: units are metres (known metric poses or calibration rig)
+    mean_reprojection_error_px: float = float("nan")
+    other_models: list = field(default_factory=list)  # [n_registered] of discarded models
+    notes: list = field(default_factory=list)  # human-readable remarks (e.g. discarded views)
+
+
+@dataclass
+class Metrics(Artifact):
+    """Flat dotted metric names to numbers (merged into ``metrics.json``)."""
+
+    values: dict = field(default_factory=dict)
