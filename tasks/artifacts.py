@@ -50,11 +50,14 @@ class DatasetMeta(Artifact):
     gt_vertices: np.ndarray = _empty(0, 3)  # (V, 3) metres, world frame
     gt_faces: np.ndarray = _empty(0, 3, dtype=np.int32)  # (F, 3)
     gt_face_object: np.ndarray = _empty(0, dtype=np.int16)  # (F,) index into gt_objects, -1: room
-    gt_objects: list = field(default_factory=list)  # [{"name", "dims_m", "area_m2", "volume_m3", ...}]
+    gt_objects: list = field(
+        default_factory=list
+    )  # [{"name", "dims_m", "area_m2", "volume_m3", ...}]
     scene_extent_m: float | None = None  # diagonal of the ground-truth scene's bounding box
     roi_min: list | None = None  # optional region of interest, world frame
     roi_max: list | None = None
     source: str = ""  # human-readable description (folder path or "built-in indoor scene")
+    skipped: list = field(default_factory=list)  # [{"name", "source", "problem"}] unusable inputs
 
 
 @dataclass
@@ -67,6 +70,7 @@ class ImageArtifact(Artifact):
     problem: str = ""
     rgb: np.ndarray = _empty(0, 0, 3, dtype=np.uint8)  # (H, W, 3) uint8, sRGB
     camera_group: str = "default"
+    scale: float = 1.0  # stored pixels per pixel of the file (< 1 when ingest downscaled)
 
     @property
     def size(self) -> tuple[int, int]:

@@ -99,7 +99,7 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     eye = np.asarray(eye, np.float64)
     z = np.asarray(target, np.float64) - eye
     z /= np.linalg.norm(z)
-    x = np.cross(z, -np.asarray(up, np.float64))
+    x = np.cross(-np.asarray(up, np.float64), z)  # image y (down) is -up: x = y x z
     n = np.linalg.norm(x)
     if n < 1e-9:
         raise ValueError(f"look_at: viewing direction {z} is parallel to up={up}")

@@ -1,0 +1,3 @@
+# Decode and validate every image once (one cached task per image).
+# ingest.max_size=1600 downscales large photos (intrinsics are scaled to match).
+defaults: [default_schema, _self_]

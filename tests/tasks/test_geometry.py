@@ -1,0 +1,86 @@
+"""Pin the camera and pixel conventions of tasks/geometry.py."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tasks import geometry as geo
+
+
+def test_principal_point_projects_to_image_centre_pixel():
+    # 640x480 with the principal point at the image centre: our cx = (640 - 1) / 2.
+    K = geo.intrinsics(525, 525, 319.5, 239.5)
+    pose = geo.compose(np.eye(3), [0, 0, 0])
+    uv, z = geo.project(K, pose, np.array([[0.0, 0.0, 2.0]]))
+    np.testing.assert_allclose(uv, [[319.5, 239.5]])
+    assert z[0] == 2.0
+    # COLMAP puts the same principal point at (320, 240).
+    np.testing.assert_allclose(geo.k_to_colmap(K)[:2, 2], [320.0, 240.0])
+    np.testing.assert_allclose(geo.k_from_colmap(geo.k_to_colmap(K)), K)
+    np.testing.assert_allclose(geo.pixels_to_colmap([[0.0, 0.0]]), [[0.5, 0.5]])
+
+
+def test_camera_axes_x_right_y_down_z_forward():
+    K = geo.intrinsics(100, 100, 50, 50)
+    pose = geo.compose(np.eye(3), [0, 0, 0])
+    uv, _ = geo.project(K, pose, np.array([[1.0, 0, 10], [0, 1.0, 10]]))
+    assert uv[0, 0] > 50 and uv[0, 1] == 50  # +x is to the right
+    assert uv[1, 1] > 50 and uv[1, 0] == 50  # +y is down
+
+
+def test_pose_inverse_and_centre():
+    R = geo.look_at([1.0, 2.0, 3.0], [0, 0, 0])[:, :3]
+    pose = geo.look_at([1.0, 2.0, 3.0], [0, 0, 0])
+    np.testing.assert_allclose(geo.camera_center(pose), [1, 2, 3], atol=1e-12)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0)
+    back = geo.invert_pose(geo.invert_pose(pose))
+    np.testing.assert_allclose(back, pose, atol=1e-12)
+    stack = np.stack([pose, geo.look_at([0, 3, 1], [0, 0, 0])])
+    np.testing.assert_allclose(geo.camera_center(stack)[1], [0, 3, 1], atol=1e-12)
+
+
+def test_look_at_keeps_world_up_up_in_the_image():
+    K = geo.intrinsics(100, 100, 50, 50)
+    pose = geo.look_at([3.0, 0, 0], [0, 0, 0], up=(0, 0, 1))
+    uv, z = geo.project(K, pose, np.array([[0.0, 0, 0], [0, 0, 1.0]]))
+    assert z[0] == pytest.approx(3.0)
+    np.testing.assert_allclose(uv[0], [50, 50], atol=1e-9)
+    assert uv[1, 1] < 50  # a point above the target appears higher (smaller v)
+    with pytest.raises(ValueError, match="parallel"):
+        geo.look_at([0, 0, 3.0], [0, 0, 0], up=(0, 0, 1))
+
+
+def test_backproject_inverts_project_with_z_depth():
+    rng = np.random.default_rng(0)
+    K = geo.intrinsics(525, 520, 319.5, 239.5)
+    pose = geo.look_at([0.5, -1.5, 0.8], [0, 0, 0.1])
+    pts = rng.uniform(-0.3, 0.3, (50, 3))
+    uv, z = geo.project(K, pose, pts)
+    np.testing.assert_allclose(geo.backproject(K, pose, uv, z), pts, atol=1e-9)
+
+
+def test_depth_z_vs_ray_length():
+    K = geo.intrinsics(100, 100, 1.0, 1.0)
+    ray = np.full((3, 3), 2.0)
+    z = geo.depth_z_from_ray_length(K, ray)
+    assert z[1, 1] == pytest.approx(2.0)  # centre pixel: along the axis
+    assert z[0, 0] == pytest.approx(2.0 / np.sqrt(1 + 2 * 0.01**2))
+
+
+def test_umeyama_recovers_similarity():
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(20, 3))
+    R = geo.look_at([1, 2, 3], [0, 0, 0])[:, :3]
+    dst = 2.5 * src @ R.T + [1.0, -2.0, 0.5]
+    s, R_est, t = geo.umeyama(src, dst)
+    assert s == pytest.approx(2.5)
+    np.testing.assert_allclose(R_est, R, atol=1e-9)
+    np.testing.assert_allclose(t, [1.0, -2.0, 0.5], atol=1e-9)
+    assert geo.rotation_angle_deg(R_est @ R.T) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_shape_errors_show_the_bad_shape():
+    with pytest.raises(ValueError, match=r"pose.shape=\(4, 4\)"):
+        geo.check_pose(np.eye(4))
