@@ -57,6 +57,7 @@ def run(config: dict, run_dir: Path) -> dict:
     """Run the configured pipeline; returns the manifest written to ``run.json``."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "error.log").unlink(missing_ok=True)  # from an earlier run in the same folder
     t0 = time.perf_counter()
     store = Store(config["cache"]["root"])
     try:

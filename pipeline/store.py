@@ -130,7 +130,11 @@ def _read_group(zstore, where: str) -> tuple[Artifact, dict]:
     cls = _load_type(meta["type"])
     kwargs = json.loads(meta["fields"])
     for name in meta["arrays"]:
-        kwargs[name] = np.asarray(group[name][...])
+        arr = np.asarray(group[name][...])
+        if arr.dtype.byteorder in "<>":
+            # zarr returns explicit-endian dtypes ('<d'); open3d and others want native ones.
+            arr = arr.astype(np.dtype(f"{arr.dtype.kind}{arr.dtype.itemsize}"))
+        kwargs[name] = np.ascontiguousarray(arr)
     known = {f.name for f in dataclasses.fields(cls)}
     kwargs = {k: v for k, v in kwargs.items() if k in known}
     return cls(**kwargs), json.loads(meta["info"])

@@ -154,8 +154,10 @@ def summarize(params: dict, meta: DatasetMeta, images: list[ImageArtifact]) -> D
             # pixel centres: u' + 0.5 = s (u + 0.5)
             K[i, :2, :2] *= s
             K[i, :2, 2] = s * (K[i, :2, 2] + 0.5) - 0.5
+    # A plain DatasetMeta: subclasses (the built-in scene) carry render data nobody needs here.
+    base = DatasetMeta(**{f.name: getattr(meta, f.name) for f in dataclasses.fields(DatasetMeta)})
     out = dataclasses.replace(
-        meta,
+        base,
         names=[meta.names[i] for i in keep],
         width=[images[i].size[0] for i in keep],
         height=[images[i].size[1] for i in keep],

@@ -31,6 +31,25 @@ right one.  The depth camera has the pose of the colour camera and ``K_depth`` =
 ``depth_scale`` (0.5) about the pixel *corners*: ``fx_d = s fx``, ``cx_d = s (cx + 0.5) - 0.5``;
 for 640x480 with cx = 319.5 this gives 320x240 with cx_d = 159.5 = (320 - 1) / 2.
 
+Objects on the table top (z = 0.75), axis-aligned, apart from each other: a box 0.30 x 0.20 x
+0.15 m, a cylinder r 0.06 m h 0.20 m (128 segments), a sphere r 0.08 m touching the table
+(UV sphere, 160 x 80: mesh area / volume 0.03 % / 0.06 % below the analytic values) and a
+matte uniform light-grey block 0.12 x 0.10 x 0.08 m (``textureless``).  ``gt_objects`` holds
+per object ``name``, ``dims_m`` (axis-aligned extents), analytic ``area_m2`` / ``volume_m3``,
+``center_m`` (bounding-box centre), ``textureless`` and the mesh-measured ``mesh_area_m2`` /
+``mesh_volume_m3`` / ``mesh_dims_m``.  ``scene_extent_m`` is the diagonal of the bounding box
+of the table (floor to table top) and the objects, the reconstructable region, which is also
+``roi_min`` / ``roi_max``: x [-0.5, 0.5], y [-0.35, 0.35], z [0, 0.95], 1.547 m.
+
+Textures (S = ``texture_size`` texels square, uint8 sRGB): every surface gets its own image,
+stretched once over it (no repetition, so no repeated features): floor 4.9 mm texels, walls
+4.9 x 2.5 mm, table top 1.0 x 0.7 mm, object faces 0.3-1 mm (at 1024).  The images are
+scikit-image samples (gravel, moon, brick, rocket, motorcycle, camera/coins/grass/page,
+immunohistochemistry, astronaut, coffee, chelsea) or procedural wood, each modulated by
+seeded multi-octave noise for unique fine detail; the block is a constant grey.  Against
+aliasing, textures are sampled trilinearly from mip-maps (area-based level of detail per
+sample) and colour images are rendered at ``supersample`` x and box-downsampled.
+
 Shading is Lambertian and view-independent (albedo from the texture, in linear light; ambient
 + one directional fill light + one point light with ray-traced hard shadows), so a surface
 point has the same colour in every view up to texture filtering.  Colours are sRGB uint8.
@@ -41,14 +60,13 @@ from __future__ import annotations
 import io
 import logging
 import math
-import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from tasks.artifacts import Artifact, DatasetMeta
-from tasks.geometry import compose, intrinsics, k_to_colmap
+from tasks.geometry import intrinsics, k_to_colmap, look_at
 
 log = logging.getLogger(__name__)
 
@@ -64,11 +82,11 @@ DEFAULT_PARAMS: dict = {
     "fy": 525.0,
     "cx": None,  # None: image centre (W - 1) / 2 in our convention
     "cy": None,  # None: (H - 1) / 2
-    "orbit_radius_m": 1.15,  # horizontal distance of the cameras from the table centre
-    "orbit_height_m": 0.55,  # camera height above the table top
+    "orbit_radius_m": 1.0,  # horizontal distance of the cameras from the table centre
+    "orbit_height_m": 0.5,  # camera height above the table top
     "orbit_height_variation_m": 0.05,  # amplitude of the sinusoidal height variation
     "orbit_phase_deg": 20.0,  # azimuth of view 0 (degrees, from +x towards +y)
-    "look_at_height_m": 0.06,  # the cameras look at this point above the table-top centre
+    "look_at_height_m": 0.05,  # the cameras look at this point above the table-top centre
     "stereo_baseline_m": 0.10,
     "depth_scale": 0.5,  # depth-camera resolution / colour resolution (640x480 -> 320x240)
     "texture_size": 1024,  # S: every texture is S x S texels
@@ -85,6 +103,8 @@ DEFAULT_PARAMS: dict = {
     "depth_min_m": 0.2,  # depth-camera working range; outside: 0 (missing)
     "depth_max_m": 6.0,
 }
+
+RENDER_KEYS = frozenset(list(DEFAULT_PARAMS)[list(DEFAULT_PARAMS).index("supersample") :])
 
 ROOM_SIZE_M = (5.0, 5.0, 2.6)
 TABLE_TOP_Z_M = 0.75
@@ -117,9 +137,9 @@ MATERIALS = (
 )
 
 LIGHTS: dict = {
-    "ambient": 0.22,  # irradiance added everywhere (linear units)
-    "directional": [{"direction_to_light": [-0.35, 0.5, 0.8], "irradiance": 0.25}],
-    "point": [{"position_m": [0.8, -0.6, 2.2], "intensity": 1.9, "shadows": True}],
+    "ambient": 0.28,  # irradiance added everywhere (linear units)
+    "directional": [{"direction_to_light": [-0.35, 0.5, 0.8], "irradiance": 0.22}],
+    "point": [{"position_m": [0.6, -0.5, 2.3], "intensity": 1.5, "shadows": True}],
 }
 
 _INVALID = np.uint32(0xFFFFFFFF)  # open3d's INVALID_ID
@@ -196,8 +216,8 @@ def resolve_params(params: dict | None) -> dict:
         if out[key] < lo:
             raise ValueError(f"{key}={out[key]} but expected >= {lo}")
     s = out["texture_size"]
-    if s < 16 or s & (s - 1):
-        raise ValueError(f"texture_size={s} but expected a power of two >= 16")
+    if s < 16 or s > 2048 or s & (s - 1):
+        raise ValueError(f"texture_size={s} but expected a power of two in [16, 2048]")
     if out["sphere_segments"] < 16 or out["sphere_segments"] % 4:
         raise ValueError(
             f"sphere_segments={out['sphere_segments']} but expected a multiple of 4 >= 16"
@@ -491,7 +511,7 @@ def _make_textures(size: int, seed: int) -> np.ndarray:
             base = (0.30 + 0.65 * g)[..., None] * np.array([0.92, 0.80, 0.64])
         elif name == "ceiling":
             g = _resize(_gray(data.moon()), size)
-            base = (0.70 + 0.25 * (g - g.mean()) / max(float(g.std()), 1e-6) * 0.15)[..., None]
+            base = (0.72 + 0.05 * (g - g.mean()) / max(float(g.std()), 1e-6))[..., None]
             base = base * np.array([0.97, 0.96, 0.93])
         elif name == "wall_north":  # brick, tiled twice horizontally so the 5 x 2.6 m wall
             g = _gray(data.brick())  # gets roughly square bricks
@@ -501,9 +521,16 @@ def _make_textures(size: int, seed: int) -> np.ndarray:
             base = _resize(np.asarray(data.rocket(), np.float32) / 255.0, size)
         elif name == "wall_south":
             base = _resize(np.asarray(data.stereo_motorcycle()[0], np.float32) / 255.0, size)
-        elif name == "wall_west":
-            g = _resize(_gray(data.cell()), size)
-            base = (0.15 + 0.85 * g)[..., None] * np.array([0.55, 0.80, 0.62])
+        elif name == "wall_west":  # a 2 x 2 poster mosaic of grey sample images
+            tiles = [_gray(im) for im in (data.camera(), data.coins(), data.grass(), data.page())]
+            half = size // 2
+            g = np.vstack(
+                [
+                    np.hstack([_resize(tiles[0], half), _resize(tiles[1], half)]),
+                    np.hstack([_resize(tiles[2], half), _resize(tiles[3], half)]),
+                ]
+            )
+            base = (0.08 + 0.9 * g)[..., None] * np.array([0.78, 0.92, 0.85])
         elif name == "table_top":  # granite-like
             base = _resize(np.asarray(data.immunohistochemistry(), np.float32) / 255.0, size)
         elif name == "table_wood":
@@ -540,22 +567,6 @@ def _scale_k(K: np.ndarray, s: float) -> np.ndarray:
     return out
 
 
-def _look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """``cam_from_world`` (3, 4) of a camera at ``eye`` looking at ``target``, ``up`` upwards.
-
-    Camera x = forward x up (image right), y = forward x x (image down), z = forward.
-    """
-    eye = np.asarray(eye, np.float64)
-    z = np.asarray(target, np.float64) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, np.float64))
-    if np.linalg.norm(x) < 1e-9:
-        raise ValueError(f"viewing direction {z} is parallel to up={up}")
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
-    return compose(R, -R @ eye)
-
-
 def _orbit_poses(p: dict) -> np.ndarray:
     n = p["n_views"]
     az = np.radians(p["orbit_phase_deg"]) + 2 * np.pi * np.arange(n) / n
@@ -563,7 +574,10 @@ def _orbit_poses(p: dict) -> np.ndarray:
     r = p["orbit_radius_m"]
     target = (0.0, 0.0, TABLE_TOP_Z_M + p["look_at_height_m"])
     return np.stack(
-        [_look_at((r * math.cos(a), r * math.sin(a), zi), target) for a, zi in zip(az, z)]
+        [
+            look_at((r * math.cos(a), r * math.sin(a), zi), target)
+            for a, zi in zip(az, z, strict=True)
+        ]
     )
 
 
@@ -704,9 +718,7 @@ def build_indoor_scene(params: dict) -> SceneModel:
         room_size_m=list(ROOM_SIZE_M),
         table_top_z_m=TABLE_TOP_Z_M,
         seed=p["seed"],
-        build_params={
-            k: p[k] for k in list(DEFAULT_PARAMS)[: list(DEFAULT_PARAMS).index("supersample")]
-        },
+        build_params={k: p[k] for k in DEFAULT_PARAMS if k not in RENDER_KEYS},
     )
     log.info(
         "indoor scene: %d views, %d vertices, %d faces, %d textures of %d px, extent %.3f m",
@@ -769,25 +781,44 @@ class _Renderer:
         e1, e2 = uvb - uva, uvc - uva
         area_uv = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
         self.texel_m = np.sqrt(area3 / np.maximum(area_uv * size * size, 1e-18)).astype(np.float32)
-        # atlas: all mip levels of all textures, linear light, flattened rows of RGB
-        chunks, offsets, pos = [], np.zeros((n_tex, self.n_levels), np.int64), 0
+        self.inv_texel = (1.0 / self.texel_m).astype(np.float32)
+        # faces whose corner normals differ from the face normal get interpolated normals
+        fnorm = np.cross(b - a, c - a)
+        fnorm /= np.maximum(np.linalg.norm(fnorm, axis=1, keepdims=True), 1e-300)
+        self.face_smooth = np.any(
+            np.einsum("fkj,fj->fk", self.face_normals.astype(np.float64), fnorm) < 1 - 1e-6, 1
+        )
+        # per face: uv0, uv1 - uv0, uv2 - uv0 (F, 6); a texture's row offset in the atlas
+        fuv = self.face_uv
+        self.face_uv_lin = np.hstack([fuv[:, 0], fuv[:, 1] - fuv[:, 0], fuv[:, 2] - fuv[:, 0]])
+        self.face_row0 = (self.face_material * size).astype(np.float32)
+        # atlas (uint16, linear light): texture t's mip chain in rows [t S, (t + 1) S), level 0
+        # at column 0, level l >= 1 (size S / 2^l) at column S, row S (1 - 2^(1 - l))
+        if n_tex * size >= 32767:
+            raise ValueError(f"{n_tex} textures of {size} px exceed cv2.remap's 32767 rows")
+        self.level_size = np.array([size >> lv for lv in range(self.n_levels)], np.float32)
+        self.level_x = np.array([0] + [size] * (self.n_levels - 1), np.float32)
+        self.level_y = np.array(
+            [0] + [size - (size >> (lv - 1)) for lv in range(1, self.n_levels)], np.float32
+        )
+        atlas = np.zeros((n_tex * size, size + size // 2, 3), np.uint16)
         for t in range(n_tex):
             level = _SRGB_TO_LINEAR[tex[t]]
             for lv in range(self.n_levels):
+                s = size >> lv
                 if lv:
-                    s = size >> lv
                     level = cv2.resize(level, (s, s), interpolation=cv2.INTER_AREA)
-                offsets[t, lv] = pos
-                chunks.append(level.reshape(-1, 3).astype(np.float16))
-                pos += level.shape[0] * level.shape[1]
-        self.atlas = np.concatenate(chunks)
-        self.offsets = offsets
+                x0, y0 = int(self.level_x[lv]), t * size + int(self.level_y[lv])
+                atlas[y0 : y0 + s, x0 : x0 + s] = np.round(level * 65535.0).astype(np.uint16)
+        self.atlas = atlas
         lights = scene.lights or LIGHTS
         self.ambient = float(lights.get("ambient", 0.0))
         self.directional = [
             (
-                np.asarray(d["direction_to_light"], np.float32)
-                / np.linalg.norm(d["direction_to_light"]),
+                (
+                    np.asarray(d["direction_to_light"], np.float64)
+                    / np.linalg.norm(d["direction_to_light"])
+                ).astype(np.float32),
                 float(d["irradiance"]),
             )
             for d in lights.get("directional", [])
@@ -822,38 +853,42 @@ class _Renderer:
         )
 
     # -- textures
-    def _bilinear(self, mat, u, v, lv):
-        s = (self.size >> lv).astype(np.int64)
-        sf = s.astype(np.float32)
-        x = u * sf - 0.5
-        y = v * sf - 0.5
-        x0 = np.floor(x)
-        y0 = np.floor(y)
-        fx = (x - x0)[:, None]
-        fy = (y - y0)[:, None]
-        x0 = x0.astype(np.int64)
-        y0 = y0.astype(np.int64)
-        smax = s - 1
-        xa, xb = np.clip(x0, 0, smax), np.clip(x0 + 1, 0, smax)
-        ya, yb = np.clip(y0, 0, smax), np.clip(y0 + 1, 0, smax)
-        base = self.offsets[mat, lv]
-        ra, rb = base + ya * s, base + yb * s
-        at = self.atlas
-        top = at[ra + xa].astype(np.float32) * (1 - fx) + at[ra + xb].astype(np.float32) * fx
-        bot = at[rb + xa].astype(np.float32) * (1 - fx) + at[rb + xb].astype(np.float32) * fx
-        return top * (1 - fy) + bot * fy
+    def _remap(self, x, y):
+        """Bilinear lookup of (N,) atlas coordinates (texel centres at integers), (N, 3)."""
+        import cv2
 
-    def sample(self, mat, u, v, lod):
-        """Trilinear (mip-mapped bilinear) albedo, (N, 3) linear float32."""
+        n = len(x)
+        cols = 1024
+        rows = -(-n // cols)
+        mx = np.zeros(rows * cols, np.float32)
+        my = np.zeros(rows * cols, np.float32)
+        mx[:n], my[:n] = x, y
+        out = cv2.remap(
+            self.atlas,
+            mx.reshape(rows, cols),
+            my.reshape(rows, cols),
+            interpolation=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        return out.reshape(-1, 3)[:n]
+
+    def _level_coords(self, row0, u, v, lv):
+        s = self.level_size[lv]
+        x = self.level_x[lv] + np.clip(u * s - 0.5, 0.0, s - 1.0)
+        y = row0 + self.level_y[lv] + np.clip(v * s - 0.5, 0.0, s - 1.0)
+        return x, y
+
+    def sample(self, row0, u, v, lod):
+        """Trilinear (mip-mapped bilinear) albedo, (N, 3) linear float32 in [0, 1]."""
         lod = np.clip(lod, 0.0, self.n_levels - 1.0)
-        l0 = np.floor(lod).astype(np.int64)
-        frac = (lod - l0).astype(np.float32)[:, None]
+        l0f = np.floor(lod)
+        frac = lod - l0f  # float32, not promoted
+        l0 = l0f.astype(np.int32)
         l1 = np.minimum(l0 + 1, self.n_levels - 1)
-        c0 = self._bilinear(mat, u, v, l0)
-        blend = frac[:, 0] > 1e-3
-        if np.any(blend):
-            c1 = self._bilinear(mat[blend], u[blend], v[blend], l1[blend])
-            c0[blend] += (c1 - c0[blend]) * frac[blend]
+        c0 = self._remap(*self._level_coords(row0, u, v, l0)).astype(np.float32)
+        c1 = self._remap(*self._level_coords(row0, u, v, l1)).astype(np.float32)
+        c0 += (c1 - c0) * frac[:, None]
+        c0 *= np.float32(1.0 / 65535.0)
         return c0
 
     # -- shading
@@ -861,49 +896,67 @@ class _Renderer:
         """(N, 3) linear radiance of the hit rays (all rays must hit)."""
         d = rays[:, 3:]
         pos = rays[:, :3] + t[:, None] * d
-        w1, w2 = bary[:, 0:1], bary[:, 1:2]
-        w0 = 1.0 - w1 - w2
-        fuv = self.face_uv[prim]
-        uv = w0 * fuv[:, 0] + w1 * fuv[:, 1] + w2 * fuv[:, 2]
-        fn = self.face_normals[prim]
-        n = w0 * fn[:, 0] + w1 * fn[:, 1] + w2 * fn[:, 2]
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        ngeo = ngeo * np.sign(np.einsum("ij,ij->i", ngeo, n))[:, None]
-        dn = np.linalg.norm(d, axis=1)
-        cos_v = np.abs(np.einsum("ij,ij->i", d, ngeo)) / dn
-        # footprint of one sample on the surface (area-based, m) over the texel size
-        rho = t / focal / np.sqrt(np.maximum(cos_v, 0.02)) / self.texel_m[prim]
-        lod = np.log2(np.maximum(rho, 1e-6)) + lod_bias
-        albedo = self.sample(self.face_material[prim], uv[:, 0], uv[:, 1], lod)
+        w1, w2 = bary[:, 0], bary[:, 1]
+        f = self.face_uv_lin[prim]
+        u = f[:, 0] + w1 * f[:, 2] + w2 * f[:, 4]
+        v = f[:, 1] + w1 * f[:, 3] + w2 * f[:, 5]
+        # shading normal: the face normal, interpolated corner normals on smooth faces
+        n = ngeo.copy()
+        sm = np.flatnonzero(self.face_smooth[prim])
+        if len(sm):
+            fn = self.face_normals[prim[sm]]
+            a1, a2 = w1[sm, None], w2[sm, None]
+            ns = fn[:, 0] + a1 * (fn[:, 1] - fn[:, 0]) + a2 * (fn[:, 2] - fn[:, 0])
+            n[sm] = ns / np.sqrt(np.einsum("ij,ij->i", ns, ns))[:, None]
+        cos_v = np.abs(np.einsum("ij,ij->i", d, ngeo))
+        cos_v /= np.sqrt(np.einsum("ij,ij->i", d, d))
+        # footprint of one sample on the surface (area-based, m) over the texel size (m)
+        rho = t * (np.float32(1.0 / focal) * self.inv_texel[prim])
+        rho /= np.sqrt(np.maximum(cos_v, np.float32(0.02)))
+        lod = np.log2(np.maximum(rho, np.float32(1e-6)))
+        lod += np.float32(lod_bias)
+        albedo = self.sample(self.face_row0[prim], u, v, lod)
         irr = np.full(len(t), self.ambient, np.float32)
         for direction, e in self.directional:
-            irr += e * np.maximum(n @ direction, 0.0)
+            irr += np.float32(e) * np.maximum(n @ direction, 0.0)
         for lpos, intensity, casts in self.point:
             vec = lpos - pos
             d2 = np.einsum("ij,ij->i", vec, vec)
-            c = np.einsum("ij,ij->i", n, vec) / np.sqrt(d2)
-            lit = c > 0
-            e = np.where(lit, intensity * c / d2, 0.0).astype(np.float32)
-            if shadows and casts and np.any(lit):
-                o3d = self.o3d
-                org = pos[lit] + 2e-4 * ngeo[lit]
-                srays = np.hstack([org, lpos - org]).astype(np.float32)
-                occ = self.rs.test_occlusions(o3d.core.Tensor(srays), tnear=0.0, tfar=0.9999)
-                e[np.flatnonzero(lit)[occ.numpy()]] = 0.0
+            e = np.einsum("ij,ij->i", n, vec)
+            np.maximum(e, 0.0, out=e)
+            e *= np.float32(intensity) / (d2 * np.sqrt(d2))
+            if shadows and casts:  # most samples are lit: test all, no gathers
+                srays = np.empty((len(t), 6), np.float32)
+                np.multiply(ngeo, np.float32(2e-4), out=srays[:, :3])
+                srays[:, :3] += pos
+                np.subtract(lpos, srays[:, :3], out=srays[:, 3:])
+                occ = self.rs.test_occlusions(
+                    self.o3d.core.Tensor.from_numpy(srays), tnear=0.0, tfar=0.9999
+                )
+                e[occ.numpy()] = 0.0
             irr += e
-        return albedo * irr[:, None]
+        albedo *= irr[:, None]
+        return albedo
 
     def render_rgb(self, K, pose, width, height, ss, shadows, lod_bias):
         """(H, W, 3) uint8 sRGB, rendered at ``ss`` x and box-downsampled."""
+        import cv2
+
         rays, t, prim, bary, ngeo = self.cast(_scale_k(K, ss), pose, width * ss, height * ss)
         hit = prim != _INVALID
-        rad = np.zeros((len(t), 3), np.float32)
-        if np.any(hit):
-            rad[hit] = self.shade(
-                rays[hit], t[hit], prim[hit].astype(np.int64), bary[hit], ngeo[hit],
-                float(K[0, 0] * ss), shadows, lod_bias,
-            )  # fmt: skip
-        img = rad.reshape(height, ss, width, ss, 3).mean(axis=(1, 3))
+        focal = float(K[0, 0] * ss)
+        if hit.all():  # the usual case inside the closed room: no copies
+            rad = self.shade(rays, t, prim.astype(np.int64), bary, ngeo, focal, shadows, lod_bias)
+        else:
+            rad = np.zeros((len(t), 3), np.float32)
+            if np.any(hit):
+                rad[hit] = self.shade(
+                    rays[hit], t[hit], prim[hit].astype(np.int64), bary[hit], ngeo[hit],
+                    focal, shadows, lod_bias,
+                )  # fmt: skip
+        img = rad.reshape(height * ss, width * ss, 3)
+        if ss > 1:
+            img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
         return _linear_to_srgb_u8(img)
 
 
@@ -913,15 +966,36 @@ def _o3d():
     return import_open3d()
 
 
-_RENDERERS: list = []  # [(weakref to scene, renderer)], most recent last
+_RENDERERS: list = []  # [(content key, renderer)], most recent last
+
+
+def _scene_key(scene: SceneModel) -> str:
+    """Digest of everything the render state depends on (a reloaded scene hits the cache)."""
+    import hashlib
+    import json
+
+    h = hashlib.blake2b(digest_size=20)
+    for name in ("gt_vertices", "gt_faces", "gt_face_object", "face_material", "face_uv"):
+        a = np.ascontiguousarray(getattr(scene, name))
+        h.update(f"{name}{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    for name in ("face_normals", "textures"):
+        a = np.ascontiguousarray(getattr(scene, name))
+        h.update(f"{name}{a.dtype.str}{a.shape}".encode())
+        h.update(memoryview(a).cast("B"))
+    h.update(json.dumps(scene.lights, sort_keys=True).encode())
+    return h.hexdigest()
 
 
 def _renderer(scene: SceneModel) -> _Renderer:
-    for ref, r in _RENDERERS:
-        if ref() is scene:
+    """The cached render state of ``scene`` (keyed by content; the two latest are kept)."""
+    key = _scene_key(scene)
+    for i, (k, r) in enumerate(_RENDERERS):
+        if k == key:
+            _RENDERERS.append(_RENDERERS.pop(i))
             return r
     r = _Renderer(scene)
-    _RENDERERS.append((weakref.ref(scene), r))
+    _RENDERERS.append((key, r))
     del _RENDERERS[:-2]
     return r
 
@@ -931,8 +1005,10 @@ def render_view(scene: SceneModel, index: int, params: dict) -> RenderedView:
 
     ``params``: the render keys of :data:`DEFAULT_PARAMS` are used (build keys are accepted
     and ignored: the cameras come from ``scene``).  Per-view noise is seeded from
-    ``(scene.seed, index)``.  The render state (BVH, mip-mapped textures) is cached for the
-    two most recently rendered scenes; do not modify a scene's arrays after rendering it.
+    ``(scene.seed, index)``.  The render state (BVH, mip-mapped texture atlas, about 0.1 GB
+    for the default 12 textures of 1024 px) is cached for the two most recently rendered
+    scenes, keyed by a digest of the scene's content, so a scene reloaded from storage reuses
+    it.
     """
     p = resolve_params(params)
     n = len(scene.names)
@@ -1049,3 +1125,97 @@ def gt_objects_json(scene: SceneModel) -> dict:
         "roi_max": scene.roi_max,
         "objects": _json_copy(scene.gt_objects),
     }
+
+
+# ------------------------------------------------------------------------------------------
+# Stage wiring: config schema and planner (declarative; the engine runs the tasks)
+# ------------------------------------------------------------------------------------------
+
+VERSION = {"build": "1", "render": "1"}
+
+
+@dataclass
+class IndoorDatasetConfig:
+    """``dataset=indoor``: every key of :data:`DEFAULT_PARAMS` (see its comments)."""
+
+    impl: str = "tasks.scene:plan_indoor"
+    seed: int = 0
+    n_views: int = 24
+    width: int = 640
+    height: int = 480
+    fx: float = 525.0
+    fy: float = 525.0
+    cx: float | None = None
+    cy: float | None = None
+    orbit_radius_m: float = DEFAULT_PARAMS["orbit_radius_m"]
+    orbit_height_m: float = DEFAULT_PARAMS["orbit_height_m"]
+    orbit_height_variation_m: float = DEFAULT_PARAMS["orbit_height_variation_m"]
+    orbit_phase_deg: float = DEFAULT_PARAMS["orbit_phase_deg"]
+    look_at_height_m: float = DEFAULT_PARAMS["look_at_height_m"]
+    stereo_baseline_m: float = DEFAULT_PARAMS["stereo_baseline_m"]
+    depth_scale: float = DEFAULT_PARAMS["depth_scale"]
+    texture_size: int = DEFAULT_PARAMS["texture_size"]
+    sphere_segments: int = DEFAULT_PARAMS["sphere_segments"]
+    cylinder_segments: int = DEFAULT_PARAMS["cylinder_segments"]
+    supersample: int = DEFAULT_PARAMS["supersample"]
+    shadows: bool = DEFAULT_PARAMS["shadows"]
+    lod_bias: float = DEFAULT_PARAMS["lod_bias"]
+    depth_noise_k: float = DEFAULT_PARAMS["depth_noise_k"]
+    depth_noise_min_m: float = DEFAULT_PARAMS["depth_noise_min_m"]
+    depth_max_angle_deg: float = DEFAULT_PARAMS["depth_max_angle_deg"]
+    depth_dropout: float = DEFAULT_PARAMS["depth_dropout"]
+    depth_min_m: float = DEFAULT_PARAMS["depth_min_m"]
+    depth_max_m: float = DEFAULT_PARAMS["depth_max_m"]
+
+
+CONFIGS = {("dataset", "indoor"): IndoorDatasetConfig}
+
+
+def _build_task(params: dict) -> SceneModel:
+    return build_indoor_scene(params)
+
+
+def _render_task(params: dict, scene: SceneModel) -> RenderedView:
+    index = params["index"]
+    return render_view(scene, index, {k: v for k, v in params.items() if k != "index"})
+
+
+def export_ground_truth(scene: SceneModel, run_dir: Path) -> dict:
+    import json
+
+    out = Path(run_dir) / "ground_truth"
+    out.mkdir(parents=True, exist_ok=True)
+    write_gt_mesh_ply(scene, out / "scene.ply")
+    (out / "objects.json").write_text(json.dumps(gt_objects_json(scene), indent=2))
+    return {
+        "ground_truth_mesh": "ground_truth/scene.ply",
+        "ground_truth": "ground_truth/objects.json",
+    }
+
+
+def plan_indoor(cfg: dict, g) -> dict:
+    """One scene task, then one render task per view."""
+    build = {k: v for k, v in cfg.items() if k in DEFAULT_PARAMS and k not in RENDER_KEYS}
+    render = {k: v for k, v in cfg.items() if k in RENDER_KEYS}
+    scene = g.task(
+        _build_task,
+        name="dataset.scene",
+        version=VERSION["build"],
+        params=build,
+        exports=export_ground_truth,
+        describes="built-in indoor scene",
+    )
+    views = []
+    for i in range(int(cfg["n_views"])):
+        name = f"view_{i:03d}"
+        node = g.task(
+            _render_task,
+            name="dataset.render",
+            version=VERSION["render"],
+            params={**render, "index": i},
+            inputs={"scene": scene},
+            label=f"dataset.render[{name}]",
+            describes=f"indoor scene view {name}",
+        )
+        views.append({"name": name, "node": node, "camera_group": "default"})
+    return {"meta": scene, "views": views, "renders": [v["node"] for v in views]}

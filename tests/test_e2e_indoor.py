@@ -1,0 +1,195 @@
+"""End to end on the built-in indoor scene, through the command line as a user runs it."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import REPO, cli, manifest, metrics, statuses
+
+pytestmark = pytest.mark.slow
+
+# A smaller scene for the engine behaviours (kill, concurrency, clusters, sweeps).
+SMALL = ["+experiment=indoor", "dataset.n_views=12"]
+UPSTREAM = ("dataset.", "ingest.", "sfm.extract")
+
+
+def _run(tmp: Path, name: str, *args: str, cache: Path | None = None, **kw):
+    run_dir = tmp / name
+    proc = cli(*args, f"hydra.run.dir={run_dir}", f"cache.root={cache or tmp / 'cache'}", **kw)
+    return run_dir, proc
+
+
+@pytest.fixture(scope="module")
+def indoor(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("indoor")
+    run_dir, proc = _run(tmp, "first", "+experiment=indoor")
+    return tmp, run_dir, proc
+
+
+def test_indoor_run_folder_and_sfm_accuracy(indoor):
+    tmp, run_dir, proc = indoor
+    man = manifest(run_dir)
+    assert {"tasks", "exports", "config"} <= set(man)
+    for rel in ("sparse/cameras.txt", "sparse/images.txt", "sparse/points3D.txt", "sparse.ply"):
+        assert (run_dir / rel).is_file(), rel
+    assert man["exports"]["sparse"] == "sparse" and man["exports"]["metrics"] == "metrics.json"
+    assert (run_dir / "ground_truth" / "objects.json").is_file()
+    m = metrics(run_dir)
+    assert m["sfm.registered_views"] == 24 and m["sfm.total_views"] == 24
+    assert m["sfm.mean_reprojection_error_px"] <= 0.7
+    assert m["sfm.camera_center_rmse_rel"] <= 0.005
+    assert m["sfm.rotation_error_deg"] <= 0.2
+    # per-view work is one task per view
+    st = statuses(man)
+    assert sum(n.startswith("sfm.extract[") for n in st) == 24
+    assert sum(n.startswith("ingest.image[") for n in st) == 24
+    assert "computing sfm.map-" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_rerun_is_all_cached(indoor):
+    tmp, first, _ = indoor
+    run_dir, proc = _run(tmp, "again", "+experiment=indoor")
+    st = statuses(manifest(run_dir))
+    assert set(st.values()) == {"cached"}, {k: v for k, v in st.items() if v != "cached"}
+    assert metrics(run_dir) == metrics(first)
+    assert "cache hit sfm.map-" in proc.stderr
+
+
+def test_matching_option_reruns_matching_and_what_follows_only(indoor):
+    tmp, _, _ = indoor
+    run_dir, _ = _run(tmp, "ratio", "+experiment=indoor", "sfm.max_ratio=0.75")
+    st = statuses(manifest(run_dir))
+    assert st["sfm.match"] == "computed" and st["sfm.map"] == "computed"
+    assert st["sfm.metrics"] == "computed"
+    upstream = {k: v for k, v in st.items() if k.startswith(UPSTREAM)}
+    assert upstream and set(upstream.values()) == {"cached"}
+
+
+def test_dry_run_names_the_changed_value(indoor):
+    tmp, _, _ = indoor
+    run_dir, proc = _run(tmp, "dry", "+experiment=indoor", "sfm.max_ratio=0.7", "dry_run=true")
+    assert (
+        "config max_ratio: 0.8 -> 0.7" in proc.stdout
+        or "config max_ratio: 0.75 -> 0.7" in proc.stdout
+    )
+    assert "cached" in proc.stdout and not (run_dir / "run.json").exists()
+
+
+def test_misspelt_key_fails_at_compose_time(tmp_path):
+    proc = cli("+experiment=indoor", "sfm.max_ratoi=0.7", f"hydra.run.dir={tmp_path}", check=False)
+    assert proc.returncode != 0
+    assert "max_ratoi" in proc.stderr
+    assert not (tmp_path / "run.json").exists()
+
+
+def test_sweep_computes_shared_work_once(tmp_path):
+    cache = tmp_path / "cache"
+    proc = cli(
+        "-m",
+        *SMALL,
+        "sfm.max_ratio=0.8,0.7",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+        f"cache.root={cache}",
+    )
+    jobs = [manifest(tmp_path / "sweep" / str(i)) for i in range(2)]
+    computed: dict[str, int] = {}
+    for man in jobs:
+        for t in man["tasks"]:
+            computed[t["name"]] = computed.get(t["name"], 0) + (t["status"] == "computed")
+    shared = {k: v for k, v in computed.items() if k.startswith(UPSTREAM)}
+    assert shared and set(shared.values()) == {1}, shared
+    assert computed["sfm.match"] == 2, proc.stdout
+
+
+@pytest.fixture(scope="module")
+def small_clean(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("small")
+    run_dir, _ = _run(tmp, "clean", *SMALL)
+    return run_dir
+
+
+def _sparse_points(run_dir: Path) -> list[str]:
+    lines = (run_dir / "sparse" / "points3D.txt").read_text().splitlines()
+    return [ln for ln in lines if not ln.startswith("#")]
+
+
+def test_kill_then_resume_equals_clean_run(tmp_path, small_clean):
+    cache = tmp_path / "cache"
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline",
+        *SMALL,
+        f"cache.root={cache}",
+        f"hydra.run.dir={tmp_path / 'killed'}",
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    # Kill in the middle of the per-view feature extraction (some views done, some not).
+    seen = 0
+    deadline = time.monotonic() + 300
+    for line in proc.stderr:
+        if "done sfm.extract[" in line:
+            seen += 1
+            if seen == 3:
+                break
+        assert time.monotonic() < deadline, "the run never reached feature extraction"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    run_dir, _ = _run(tmp_path, "resumed", *SMALL, cache=cache)
+    st = statuses(manifest(run_dir))
+    extract = [v for k, v in st.items() if k.startswith("sfm.extract[")]
+    assert "cached" in extract and "computed" in extract
+    assert metrics(run_dir) == metrics(small_clean)
+    assert _sparse_points(run_dir) == _sparse_points(small_clean)
+    assert [t["key"] for t in manifest(run_dir)["tasks"]] == [
+        t["key"] for t in manifest(small_clean)["tasks"]
+    ]
+
+
+def test_two_runs_at_once_on_one_cache(tmp_path, small_clean):
+    cache = tmp_path / "cache"
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "pipeline",
+                *SMALL,
+                f"cache.root={cache}",
+                f"hydra.run.dir={tmp_path / f'r{i}'}",
+            ],
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    errs = [p.communicate(timeout=900)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], errs
+    m0, m1 = metrics(tmp_path / "r0"), metrics(tmp_path / "r1")
+    assert m0 == m1 == metrics(small_clean)
+
+
+def test_distributed_cluster_gives_same_keys_and_results(tmp_path, small_clean):
+    run_dir, _ = _run(tmp_path, "dist", *SMALL, "cluster=distributed", "cluster.workers=2")
+    assert [t["key"] for t in manifest(run_dir)["tasks"]] == [
+        t["key"] for t in manifest(small_clean)["tasks"]
+    ]
+    assert metrics(run_dir) == metrics(small_clean)
+    assert _sparse_points(run_dir) == _sparse_points(small_clean)
