@@ -65,6 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tasks._config import schema
 from tasks.artifacts import Artifact, DatasetMeta
 from tasks.geometry import intrinsics, k_to_colmap, look_at
 
@@ -1134,40 +1135,8 @@ def gt_objects_json(scene: SceneModel) -> dict:
 VERSION = {"build": "1", "render": "1"}
 
 
-@dataclass
-class IndoorDatasetConfig:
-    """``dataset=indoor``: every key of :data:`DEFAULT_PARAMS` (see its comments)."""
-
-    impl: str = "tasks.scene:plan_indoor"
-    seed: int = 0
-    n_views: int = 24
-    width: int = 640
-    height: int = 480
-    fx: float = 525.0
-    fy: float = 525.0
-    cx: float | None = None
-    cy: float | None = None
-    orbit_radius_m: float = DEFAULT_PARAMS["orbit_radius_m"]
-    orbit_height_m: float = DEFAULT_PARAMS["orbit_height_m"]
-    orbit_height_variation_m: float = DEFAULT_PARAMS["orbit_height_variation_m"]
-    orbit_phase_deg: float = DEFAULT_PARAMS["orbit_phase_deg"]
-    look_at_height_m: float = DEFAULT_PARAMS["look_at_height_m"]
-    stereo_baseline_m: float = DEFAULT_PARAMS["stereo_baseline_m"]
-    depth_scale: float = DEFAULT_PARAMS["depth_scale"]
-    texture_size: int = DEFAULT_PARAMS["texture_size"]
-    sphere_segments: int = DEFAULT_PARAMS["sphere_segments"]
-    cylinder_segments: int = DEFAULT_PARAMS["cylinder_segments"]
-    supersample: int = DEFAULT_PARAMS["supersample"]
-    shadows: bool = DEFAULT_PARAMS["shadows"]
-    lod_bias: float = DEFAULT_PARAMS["lod_bias"]
-    depth_noise_k: float = DEFAULT_PARAMS["depth_noise_k"]
-    depth_noise_min_m: float = DEFAULT_PARAMS["depth_noise_min_m"]
-    depth_max_angle_deg: float = DEFAULT_PARAMS["depth_max_angle_deg"]
-    depth_dropout: float = DEFAULT_PARAMS["depth_dropout"]
-    depth_min_m: float = DEFAULT_PARAMS["depth_min_m"]
-    depth_max_m: float = DEFAULT_PARAMS["depth_max_m"]
-
-
+# ``dataset=indoor``: every key of DEFAULT_PARAMS (see its comments) is a config value.
+IndoorDatasetConfig = schema("IndoorDatasetConfig", "tasks.scene:plan_indoor", DEFAULT_PARAMS)
 CONFIGS = {("dataset", "indoor"): IndoorDatasetConfig}
 
 

@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from tasks._config import schema
 from tasks.artifacts import (
     Artifact,
     DatasetMeta,
@@ -79,7 +80,7 @@ DEFAULT_PARAMS: dict = {
     "upright": False,  # True: orientation fixed to 0
     "estimate_affine_shape": False,  # affine-covariant SIFT (slower)
     "domain_size_pooling": False,  # DSP-SIFT descriptors (slower)
-    "extraction_num_threads": 1,  # threads inside one extraction (the engine runs views in parallel)
+    "extraction_num_threads": 1,  # threads in one extraction (the engine runs views in parallel)
     # --- matching (match_features) -------------------------------------------------------
     "method": "exhaustive",  # "exhaustive": all pairs; "sequential": neighbours in view order
     "overlap": 10,  # sequential: match view i with i+1 .. i+overlap
@@ -96,7 +97,7 @@ DEFAULT_PARAMS: dict = {
     "ransac_max_num_trials": 10000,
     "ransac_min_inlier_ratio": 0.25,
     "verify_multiple_models": False,  # verification: look for several motions per pair
-    "pairs_per_batch": 0,  # pairs per pycolmap call (progress granularity); 0: about P / 10
+    "pairs_per_batch": 0,  # pairs per pycolmap call (progress granularity); 0: max(50, P / 10)
     "num_threads": -1,  # matching / verification threads; -1: all cores
     "seed": 0,  # PRNG seed of RANSAC and the mapper (results are reproducible)
     # --- mapping (map_incremental / triangulate_known_poses) ------------------------------
@@ -156,8 +157,9 @@ class Matches(Artifact):
 
     Pair ``p`` links views ``pair_ids[p] = (i, j)``, ``i < j`` (indices into the feature list);
     its inlier matches are ``inliers[offsets[p]:offsets[p + 1]]``, each row a keypoint index
-    into ``features[i]`` and into ``features[j]``.  Every pair that was matched is listed, also
-    those that failed verification (``config`` 0 or 1, no inliers).
+    into ``features[i]`` and into ``features[j]``.  Every pair with at least one putative match
+    is listed (COLMAP stores no empty pairs), also those that failed verification (``config``
+    0 or 1, no inliers).
     """
 
     names: list  # [N] view names, in the order of the features
@@ -420,6 +422,8 @@ def _sample_colours(
     """(P, 3) uint8 mean colour of each point over its observations (nearest pixel)."""
     if images is None:
         return None
+    if obs_view.size and int(obs_view.max()) >= len(images):
+        raise ValueError(f"{len(images)} images given for views up to {int(obs_view.max())}")
     acc = np.zeros((n_points, 3))
     cnt = np.zeros(n_points)
     for v in np.unique(obs_view):
@@ -475,9 +479,9 @@ def _model_from_reconstruction(
             if rec.exists_camera(cid):
                 K[i], dist[i] = _camera_k_dist(rec.cameras[cid])
     if fallback_K is not None:
-        miss = ~np.isfinite(K).all(axis=(1, 2))
+        miss = ~np.isfinite(K).all(axis=(1, 2)) & np.isfinite(fallback_K).all(axis=(1, 2))
         K[miss] = fallback_K[miss]
-        dist[miss & ~np.isfinite(dist).all(1)] = 0.0
+        dist[miss] = 0.0
 
     point_ids = sorted(int(pid) for pid in rec.points3D.keys())
     P = len(point_ids)
@@ -690,7 +694,7 @@ def match_features(
     empty = Matches(names=names, method=p["method"])
     if not pairs:
         return empty
-    batch = int(p["pairs_per_batch"]) or max(1, math.ceil(len(pairs) / 10))
+    batch = int(p["pairs_per_batch"]) or max(50, math.ceil(len(pairs) / 10))
     mo, vo = _matching_options(p)
     cameras = [
         _make_camera(i + 1, f.width, f.height, Ks[i], "SIMPLE_RADIAL", p["focal_factor"], True)
@@ -768,8 +772,15 @@ def match_features(
 # ------------------------------------------------------------------------------------------
 
 
-def _pipeline_options(p: dict, refine: bool) -> pycolmap.IncrementalPipelineOptions:
+def _pipeline_options(
+    p: dict, refine: bool, constant_cameras: set[int] | None = None
+) -> pycolmap.IncrementalPipelineOptions:
+    """Mapper options; ``refine`` switches focal / distortion refinement for all cameras
+    except ``constant_cameras`` (ids), which registration and bundle adjustment keep fixed."""
     o = pycolmap.IncrementalPipelineOptions()
+    if constant_cameras:
+        o.constant_cameras = set(constant_cameras)
+        o.mapper.constant_cameras = set(constant_cameras)
     o.min_num_matches = int(p["min_num_matches"])
     o.min_model_size = int(p["min_model_size"])
     o.multiple_models = bool(p["multiple_models"])
@@ -822,19 +833,19 @@ def map_incremental(
     if refine is None:
         refine = not bool(meta.calibration_fixed)
     cameras, view_camera, notes = _group_cameras(features, meta, p, fixed=not refine)
-    if not refine and any(not c.has_prior_focal_length for c in cameras):
-        notes.append("intrinsics are held fixed only for camera groups with a known K")
-        refine_any = True
-    else:
-        refine_any = refine
+    # Held fixed: cameras with a known K when not refining; the others are refined.
+    constant = {c.camera_id for c in cameras if not refine and c.has_prior_focal_length}
+    refine_any = len(constant) < len(cameras)
+    if constant and refine_any:
+        notes.append("intrinsics held fixed only for the camera groups with a known K")
     t0 = time.perf_counter()
     _seed(p["seed"])
     registered_count = [0]
 
-    def on_next_image() -> None:
-        registered_count[0] += 1
+    def on_registered(k: int) -> None:
+        registered_count[0] += k
         if progress is not None:
-            progress(f"mapping: registered {registered_count[0]} views (of {n})")
+            progress(f"mapping: {registered_count[0]}/{n} views registered")
 
     with tempfile.TemporaryDirectory(prefix="sfm_map_") as tmp, _colmap_log(p["colmap_log_level"]):
         db_path = Path(tmp) / "database.db"
@@ -849,9 +860,9 @@ def map_incremental(
             str(db_path),
             str(Path(tmp) / "images"),
             str(out_dir),
-            options=_pipeline_options(p, refine_any),
-            initial_image_pair_callback=on_next_image,
-            next_image_callback=on_next_image,
+            options=_pipeline_options(p, refine_any, constant),
+            initial_image_pair_callback=lambda: on_registered(2),
+            next_image_callback=lambda: on_registered(1),
         )
         if not recs:
             notes.append("incremental mapping found no model (too few verified matches?)")
@@ -865,7 +876,13 @@ def map_incremental(
         best = recs[keys[0]]
         fallback = np.asarray(meta.K, np.float64) if np.size(meta.K) else None
         model = _model_from_reconstruction(
-            best, names, widths, heights, images, [cameras[c].camera_id for c in view_camera], fallback
+            best,
+            names,
+            widths,
+            heights,
+            images,
+            [cameras[c].camera_id for c in view_camera],
+            fallback,
         )
         others = [recs[k].num_reg_images() for k in keys[1:]]
     left_out = [names[i] for i in range(n) if not model.registered[i]]
@@ -921,7 +938,7 @@ def triangulate_known_poses(
         rec = pycolmap.Reconstruction()
         for cam in cameras:
             rec.add_camera_with_trivial_rig(cam)
-        for i, feat in enumerate(features):
+        for i in range(n):
             image = pycolmap.Image(
                 name=names[i],
                 keypoints=pixels_to_colmap(np.zeros((0, 2))),
@@ -935,15 +952,18 @@ def triangulate_known_poses(
         if progress is not None:
             progress(f"triangulating {len(matches.pair_ids)} pairs over {n} views")
         opts = _pipeline_options(p, refine=False)
-        rec = pycolmap.triangulate_points(
-            rec,
-            str(db_path),
-            str(Path(tmp) / "images"),
-            str(out_dir),
-            clear_points=True,
-            options=opts,
-            refine_intrinsics=False,
-        )
+        # triangulate_points reads colours from image files whatever extract_colors says (one
+        # warning per view); ours come from ``images``, so its warnings are muted here.
+        with _colmap_log(max(int(p["colmap_log_level"]), 2)):
+            rec = pycolmap.triangulate_points(
+                rec,
+                str(db_path),
+                str(Path(tmp) / "images"),
+                str(out_dir),
+                clear_points=True,
+                options=opts,
+                refine_intrinsics=False,
+            )
         model = _model_from_reconstruction(
             rec, names, [f.width for f in features], [f.height for f in features], images
         )
@@ -1326,3 +1346,121 @@ def read_colmap_text_model(
         out[name] = (K.copy(), pose, w, h)
         expect_points = True
     return out
+
+
+# ------------------------------------------------------------------------------------------
+# Stage wiring: config schemas and planners (declarative; the engine runs the tasks)
+# ------------------------------------------------------------------------------------------
+
+VERSION = {"extract": "1", "match": "1", "map": "1", "triangulate": "1", "metrics": "1"}
+
+_KEYS = list(DEFAULT_PARAMS)
+# Which task reads which keys: a matching option must not re-extract features.
+EXTRACT_KEYS = _KEYS[: _KEYS.index("method")]
+MATCH_KEYS = _KEYS[_KEYS.index("method") : _KEYS.index("camera_model")]
+MAP_KEYS = _KEYS[_KEYS.index("camera_model") : _KEYS.index("colmap_log_level")] + ["seed"]
+# Log verbosity changes no result, so it is no config value (and no part of any key).
+CONFIG_KEYS = [k for k in _KEYS if k != "colmap_log_level"]
+
+ColmapSfmConfig = schema("ColmapSfmConfig", "tasks.sfm:plan_colmap", DEFAULT_PARAMS, CONFIG_KEYS)
+KnownPosesSfmConfig = schema(
+    "KnownPosesSfmConfig", "tasks.sfm:plan_known_poses", DEFAULT_PARAMS, CONFIG_KEYS
+)
+CONFIGS = {("sfm", "colmap"): ColmapSfmConfig, ("sfm", "known_poses"): KnownPosesSfmConfig}
+
+
+def _usable(items: list, meta: DatasetMeta) -> list:
+    """The items (features, images) of the views that ingest kept, in ``meta.names`` order."""
+    by_name = {it.name: it for it in items}
+    return [by_name[n] for n in meta.names]
+
+
+def _extract_task(params: dict, image: ImageArtifact) -> Features:
+    if not image.ok:  # skipped by ingest (and reported there)
+        return Features(name=image.name, width=0, height=0)
+    return extract_features(image, None, params)
+
+
+def _match_task(params: dict, features: list, meta: DatasetMeta, progress=None) -> Matches:
+    return match_features(_usable(features, meta), params, K=meta.K, progress=progress)
+
+
+def _map_task(params, features, matches, meta, images, progress=None) -> SparseModel:
+    return map_incremental(
+        _usable(features, meta), matches, meta, params, _usable(images, meta), progress
+    )
+
+
+def _triangulate_task(params, features, matches, meta, images, progress=None) -> SparseModel:
+    return triangulate_known_poses(
+        _usable(features, meta), matches, meta, params, _usable(images, meta), progress
+    )
+
+
+def _metrics_task(params: dict, model: SparseModel, meta: DatasetMeta) -> Metrics:
+    return sfm_metrics(model, meta)
+
+
+def export_model(model: SparseModel, run_dir: Path) -> dict:
+    write_colmap_text(model, Path(run_dir) / "sparse")
+    write_points_ply(model.points_xyz, model.points_rgb, Path(run_dir) / "sparse.ply")
+    for note in model.notes:
+        log.warning("sfm: %s", note)
+    return {"sparse": "sparse", "sparse_ply": "sparse.ply"}
+
+
+def export_metrics(metrics: Metrics, run_dir: Path) -> dict:
+    return {}  # merged into metrics.json by the engine
+
+
+def _plan(cfg: dict, g, mapper, map_name: str) -> dict:
+    ing = g.stage("ingest")
+    meta = ing["meta"]
+    sub = lambda keys: {k: cfg[k] for k in keys}  # noqa: E731
+    features = [
+        g.task(
+            _extract_task,
+            name="sfm.extract",
+            version=VERSION["extract"],
+            params=sub(EXTRACT_KEYS),
+            inputs={"image": im},
+            label=im.label.replace("ingest.image", "sfm.extract"),
+        )
+        for im in ing["images"]
+    ]
+    matches = g.task(
+        _match_task,
+        name="sfm.match",
+        version=VERSION["match"],
+        params=sub(MATCH_KEYS),
+        inputs={"features": features, "meta": meta},
+        describes=f"{len(features)} views",
+    )
+    model = g.task(
+        mapper,
+        name=map_name,
+        version=VERSION[map_name.split(".")[1]],
+        params=sub(MAP_KEYS),
+        inputs={"features": features, "matches": matches, "meta": meta, "images": ing["images"]},
+        label="sfm.map",
+        exports=export_model,
+        describes=f"{len(features)} views",
+    )
+    metrics = g.task(
+        _metrics_task,
+        name="sfm.metrics",
+        version=VERSION["metrics"],
+        inputs={"model": model, "meta": meta},
+        exports=export_metrics,
+    )
+    return {"features": features, "matches": matches, "model": model, "metrics": metrics}
+
+
+def plan_colmap(cfg: dict, g) -> dict:
+    """Per-view SIFT, matching, incremental mapping, metrics."""
+    return _plan(cfg, g, _map_task, "sfm.map")
+
+
+def plan_known_poses(cfg: dict, g) -> dict:
+    """Per-view SIFT, matching, triangulation with the dataset's cameras, metrics."""
+    return _plan(cfg, g, _triangulate_task, "sfm.triangulate")

@@ -9,3 +9,5 @@ experiment: sceaux
 dataset:
   path: ../shared/data/sceaux_castle
   calibration: auto    # K.txt
+sfm:
+  max_image_size: 1600   # SIFT at 1600 px: 3x faster than 2400 px, same 11/11 registered

@@ -1,0 +1,535 @@
+"""Tests of tasks.sfm: readers, writers, metrics, and SfM on ../shared/data.
+
+Fast by default; the real-data runs are marked ``slow`` (and ``data``) and print their
+numbers (run with ``-s`` to see them).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from tasks import sfm
+from tasks.artifacts import DatasetMeta, ImageArtifact, InputError, SparseModel
+from tasks.geometry import camera_center, compose, intrinsics, look_at, project
+
+DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+TEMPLE = DATA / "temple_ring"
+SCEAUX = DATA / "sceaux_castle"
+TEMPLE_BOX = (
+    np.array([-0.023121, -0.038009, -0.091940]),
+    np.array([0.078626, 0.121636, -0.017395]),
+)
+
+log = logging.getLogger(__name__)
+
+
+def _rot(axis, deg):
+    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    R, _ = cv2.Rodrigues(axis * np.radians(deg))
+    return R
+
+
+def load_image(path: Path) -> ImageArtifact:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert bgr is not None, path
+    return ImageArtifact(
+        name=path.stem, source=str(path), ok=True, rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    )
+
+
+def ring_poses(n: int, radius: float = 2.0, height: float = 0.5) -> np.ndarray:
+    poses = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        poses.append(look_at([radius * np.cos(a), radius * np.sin(a), height], [0, 0, 0]))
+    return np.stack(poses)
+
+
+def meta_for(names, size, K=None, poses=None, fixed=False, metric=False, extent=None):
+    n = len(names)
+    return DatasetMeta(
+        names=list(names),
+        width=[size[0]] * n,
+        height=[size[1]] * n,
+        camera_group=["cam"] * n,
+        K=np.full((n, 3, 3), np.nan) if K is None else np.asarray(K, np.float64),
+        cam_from_world=np.full((n, 3, 4), np.nan) if poses is None else np.asarray(poses),
+        calibration_fixed=fixed,
+        poses_known=poses is not None,
+        metric=metric,
+        scene_extent_m=extent,
+    )
+
+
+def temple_meta(names, *, with_k=True, fixed=True):
+    par = sfm.read_middlebury_par(TEMPLE / "templeR_par.txt")
+    K = np.stack([par[n][0] for n in names]) if with_k else None
+    poses = np.stack([par[n][1] for n in names])
+    return meta_for(names, (640, 480), K=K, poses=poses, fixed=fixed and with_k, metric=True)
+
+
+needs_data = pytest.mark.skipif(not TEMPLE.is_dir(), reason="needs ../shared/data/temple_ring")
+needs_sceaux = pytest.mark.skipif(not SCEAUX.is_dir(), reason="needs ../shared/data/sceaux_castle")
+
+
+# ------------------------------------------------------------------------------------------
+# Readers
+# ------------------------------------------------------------------------------------------
+
+
+def test_read_middlebury_par(tmp_path):
+    R = _rot([0.2, 1.0, -0.3], 30)
+    t = np.array([0.1, -0.2, 0.5])
+    K = intrinsics(1520.4, 1525.9, 302.32, 246.87)
+    row = " ".join(f"{v:.17g}" for v in [*K.ravel(), *R.ravel(), *t])
+    path = tmp_path / "x_par.txt"
+    path.write_text(f"2\nimg0001.png {row}\nimg0002.png {row}\n")
+    cams = sfm.read_middlebury_par(path)
+    assert sorted(cams) == ["img0001", "img0002"]
+    K1, pose1 = cams["img0001"]
+    np.testing.assert_allclose(K1, K)
+    np.testing.assert_allclose(pose1, compose(R, t))
+
+
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        ("2\nimg.png 1 2 3\n", "22 fields"),
+        ("1\nimg.png " + " ".join(["1"] * 20) + " x\n", "not a number"),
+        ("3\nimg.png 1 0 0 0 1 0 0 0 1 1 0 0 0 1 0 0 0 1 0 0 0\n", "header says 3"),
+        ("1\nimg.png 1 0 0 0 1 0 0 0 1 1 0 0 0 2 0 0 0 1 0 0 0\n", "not a rotation"),
+        ("one\n", "image count"),
+    ],
+)
+def test_read_middlebury_par_malformed(tmp_path, text, problem):
+    path = tmp_path / "bad_par.txt"
+    path.write_text(text)
+    with pytest.raises(InputError, match=problem) as e:
+        sfm.read_middlebury_par(path)
+    assert "bad_par.txt" in str(e.value)
+
+
+def test_read_k_txt_crlf(tmp_path):
+    path = tmp_path / "K.txt"
+    path.write_bytes(b"2905.88 0 1416 \r\n0 2905.88 1064\r\n0 0 1")  # as Sceaux's K.txt
+    np.testing.assert_allclose(sfm.read_k_txt(path), intrinsics(2905.88, 2905.88, 1416, 1064))
+
+
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        ("1 0 0\n0 1 0\n", "3 rows"),
+        ("1 0 0\n0 1 0\n0 5 1\n", "not an intrinsics"),
+        ("1 0 a\n0 1 0\n0 0 1\n", "not a number"),
+    ],
+)
+def test_read_k_txt_malformed(tmp_path, text, problem):
+    path = tmp_path / "K_bad.txt"
+    path.write_text(text)
+    with pytest.raises(InputError, match=problem) as e:
+        sfm.read_k_txt(path)
+    assert "K_bad.txt" in str(e.value)
+
+
+def test_read_colmap_text_model_malformed(tmp_path):
+    (tmp_path / "cameras.txt").write_text("# comment\n1 PINHOLE 640 480 500 500 320\n")
+    (tmp_path / "images.txt").write_text("")
+    with pytest.raises(InputError, match="needs 4 parameters") as e:
+        sfm.read_colmap_text_model(tmp_path)
+    assert "cameras.txt" in str(e.value)
+    (tmp_path / "cameras.txt").write_text("1 PINHOLE 640 480 500 500 320 240\n")
+    (tmp_path / "images.txt").write_text("1 1 0 0 0 0 0 0 7 a.png\n\n")
+    with pytest.raises(InputError, match="camera 7 not in") as e:
+        sfm.read_colmap_text_model(tmp_path)
+    assert "images.txt" in str(e.value)
+    with pytest.raises(InputError, match="cannot read"):
+        sfm.read_colmap_text_model(tmp_path / "missing")
+
+
+# ------------------------------------------------------------------------------------------
+# Writers
+# ------------------------------------------------------------------------------------------
+
+
+def _synthetic_model(n_views=4, n_points=30, seed=0) -> SparseModel:
+    rng = np.random.default_rng(seed)
+    K = intrinsics(500.0, 510.0, 319.5, 239.5)
+    poses = ring_poses(n_views)
+    pts = rng.uniform(-0.5, 0.5, (n_points, 3))
+    ov, op, ouv = [], [], []
+    for v in range(n_views):
+        uv, _ = project(K, poses[v], pts)
+        ov += [v] * n_points
+        op += list(range(n_points))
+        ouv.append(uv)
+    registered = np.ones(n_views, bool)
+    registered[-1] = False
+    cam = poses.copy()
+    cam[-1] = np.nan
+    obs_view = np.array(ov, np.int32)
+    keep = obs_view != n_views - 1
+    return SparseModel(
+        names=[f"v{k}" for k in range(n_views)],
+        width=[640] * n_views,
+        height=[480] * n_views,
+        registered=registered,
+        K=np.repeat(K[None], n_views, 0),
+        dist=np.zeros((n_views, 4)),
+        cam_from_world=cam,
+        points_xyz=pts,
+        points_rgb=rng.integers(0, 255, (n_points, 3), dtype=np.uint8),
+        points_error_px=np.zeros(n_points),
+        obs_view=obs_view[keep],
+        obs_point=np.array(op, np.int32)[keep],
+        obs_uv=np.concatenate(ouv)[keep],
+    )
+
+
+def test_colmap_text_round_trip(tmp_path):
+    model = _synthetic_model()
+    sfm.write_colmap_text(model, tmp_path / "sparse")
+    back = sfm.read_colmap_text_model(tmp_path / "sparse")
+    assert sorted(back) == ["v0", "v1", "v2"]  # the unregistered view is not written
+    for i, name in enumerate(model.names[:3]):
+        K, pose, w, h = back[name]
+        np.testing.assert_allclose(K, model.K[i], atol=1e-9)
+        np.testing.assert_allclose(pose, model.cam_from_world[i], atol=1e-9)
+        assert (w, h) == (640, 480)
+    # COLMAP's files hold COLMAP's principal point: ours + 0.5.
+    line = [
+        s for s in (tmp_path / "sparse" / "cameras.txt").read_text().splitlines() if s[0] != "#"
+    ]
+    assert line[0].split()[1] == "PINHOLE"
+    np.testing.assert_allclose([float(x) for x in line[0].split()[4:]], [500, 510, 320, 240])
+    # pycolmap reads the files back; its observations are ours + 0.5, reprojection error ~0.
+    rec = pycolmap.Reconstruction()
+    rec.read_text(str(tmp_path / "sparse"))
+    assert rec.num_reg_images() == 3 and rec.num_points3D() == 30
+    assert rec.compute_mean_reprojection_error() < 1e-6
+    img = rec.find_image_with_name("v0")
+    np.testing.assert_allclose(img.points2D[0].xy, model.obs_uv[0] + 0.5, atol=1e-9)
+
+
+def test_write_points_ply(tmp_path):
+    xyz = np.array([[0.0, 1.0, 2.0], [-1.5, 2.5, 1e3]])
+    rgb = np.array([[255, 0, 10], [1, 2, 3]], np.uint8)
+    path = tmp_path / "p.ply"
+    sfm.write_points_ply(xyz, rgb, path)
+    raw = path.read_bytes()
+    head, body = raw.split(b"end_header\n")
+    assert b"binary_little_endian" in head and b"element vertex 2" in head
+    rec = np.frombuffer(
+        body,
+        dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")],
+    )
+    np.testing.assert_allclose(np.stack([rec["x"], rec["y"], rec["z"]], 1), xyz)
+    np.testing.assert_array_equal(np.stack([rec["r"], rec["g"], rec["b"]], 1), rgb)
+
+
+# ------------------------------------------------------------------------------------------
+# Metrics
+# ------------------------------------------------------------------------------------------
+
+
+def test_sfm_metrics_similarity_recovered():
+    rng = np.random.default_rng(1)
+    n = 10
+    gt = ring_poses(n)
+    s0, R0, t0 = 3.7, _rot([1, 2, 3], 40), np.array([5.0, -2.0, 1.0])  # x_est = s0 R0 x_gt + t0
+    est = []
+    for P in gt:
+        R_est = P[:, :3] @ R0.T @ _rot(rng.normal(size=3), 0.05)  # 0.05 deg rotation noise
+        c_est = s0 * R0 @ camera_center(P) + t0 + rng.normal(scale=1e-4 * s0, size=3)
+        est.append(compose(R_est, -R_est @ c_est))
+    est = np.stack(est)
+    est[3] = np.nan  # one unregistered view
+    registered = np.ones(n, bool)
+    registered[3] = False
+    model = SparseModel(
+        names=[f"v{k}" for k in range(n)],
+        width=[640] * n,
+        height=[480] * n,
+        registered=registered,
+        cam_from_world=est,
+        mean_reprojection_error_px=0.5,
+    )
+    m = sfm.sfm_metrics(model, meta_for(model.names, (640, 480), poses=gt)).values
+    assert m["sfm.registered_views"] == 9 and m["sfm.total_views"] == 10
+    assert m["sfm.scale"] == pytest.approx(1 / s0, rel=1e-3)
+    assert m["sfm.camera_center_rmse_m"] < 5e-4
+    assert m["sfm.extent_from_cameras"] == 1
+    c = camera_center(gt)
+    assert m["sfm.extent_m"] == pytest.approx(np.linalg.norm(c.max(0) - c.min(0)))
+    assert m["sfm.camera_center_rmse_rel"] == pytest.approx(
+        m["sfm.camera_center_rmse_m"] / m["sfm.extent_m"]
+    )
+    assert m["sfm.rotation_error_deg"] < 0.1 and m["sfm.rotation_error_max_deg"] < 0.1
+    # A given scene extent is used as is.
+    m2 = sfm.sfm_metrics(model, meta_for(model.names, (640, 480), poses=gt, extent=10.0)).values
+    assert m2["sfm.extent_m"] == 10.0 and m2["sfm.extent_from_cameras"] == 0
+    # Exactly transformed poses give zero error.
+    exact = []
+    for P in gt:
+        R_est = P[:, :3] @ R0.T
+        exact.append(compose(R_est, -R_est @ (s0 * R0 @ camera_center(P) + t0)))
+    model.cam_from_world = np.stack(exact)
+    model.registered[:] = True
+    m3 = sfm.sfm_metrics(model, meta_for(model.names, (640, 480), poses=gt)).values
+    assert m3["sfm.camera_center_rmse_m"] < 1e-9 and m3["sfm.rotation_error_max_deg"] < 1e-6
+
+
+def test_sfm_metrics_without_poses():
+    model = SparseModel(names=["a", "b"], width=[1, 1], height=[1, 1], registered=np.ones(2, bool))
+    m = sfm.sfm_metrics(model, meta_for(["a", "b"], (1, 1))).values
+    assert m["sfm.registered_views"] == 2 and "sfm.rotation_error_deg" not in m
+
+
+# ------------------------------------------------------------------------------------------
+# Extraction, pairs, errors
+# ------------------------------------------------------------------------------------------
+
+
+def _texture(w, h, seed=0):
+    rng = np.random.default_rng(seed)
+    small = rng.integers(0, 255, (h // 8, w // 8, 3), dtype=np.uint8)
+    img = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+    return cv2.GaussianBlur(img, (0, 0), 1.5)
+
+
+def test_extract_features_matches_colmap_database_route(tmp_path):
+    rgb = _texture(900, 600)
+    image = ImageArtifact(name="tex", source="synthetic", ok=True, rgb=rgb)
+    params = {"max_image_size": 450, "max_num_features": 2000}
+    f = sfm.extract_features(image, None, params)
+    assert (f.width, f.height, f.extraction_width, f.extraction_height) == (900, 600, 450, 300)
+    assert f.keypoints.dtype == np.float32 and f.keypoints.shape[1] == 6
+    assert f.descriptors.dtype == np.uint8 and f.descriptors.shape == (len(f.keypoints), 128)
+    assert len(f.keypoints) > 100
+    assert f.keypoints[:, 0].max() > 450  # scaled back to full resolution
+    # Same as pycolmap.extract_features on a one-image database (bit for bit).
+    (tmp_path / "img").mkdir()
+    cv2.imwrite(str(tmp_path / "img" / "tex.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    opts = sfm._extraction_options(sfm._params(params))
+    pycolmap.extract_features(
+        str(tmp_path / "db.db"),
+        str(tmp_path / "img"),
+        extraction_options=opts,
+        device=pycolmap.Device.cpu,
+    )
+    with pycolmap.Database.open(str(tmp_path / "db.db")) as db:
+        iid = db.read_all_images()[0].image_id
+        np.testing.assert_array_equal(db.read_keypoints(iid), f.keypoints)
+        np.testing.assert_array_equal(db.read_descriptors(iid).data, f.descriptors)
+
+
+def test_extract_features_rejects_bad_image():
+    bad = ImageArtifact(name="x", source="/some/x.png", ok=False, problem="truncated file")
+    with pytest.raises(InputError, match="truncated file"):
+        sfm.extract_features(bad, None, {})
+    with pytest.raises(ValueError, match="unknown sfm params"):
+        sfm.extract_features(bad, None, {"max_image_sise": 3})
+
+
+def test_image_pairs():
+    assert sfm.image_pairs(4, {}) == [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+    seq = sfm.image_pairs(10, {"method": "sequential", "overlap": 2, "quadratic_overlap": False})
+    assert seq == sorted({(i, i + s) for i in range(10) for s in (1, 2) if i + s < 10})
+    quad = sfm.image_pairs(20, {"method": "sequential", "overlap": 4})
+    assert (0, 8) in quad and (0, 5) not in quad and (0, 4) in quad
+    ring = sfm.image_pairs(
+        6, {"method": "sequential", "overlap": 1, "loop": True, "quadratic_overlap": False}
+    )
+    assert (0, 5) in ring and len(ring) == 6
+    with pytest.raises(ValueError, match="method"):
+        sfm.image_pairs(3, {"method": "vocab"})
+
+
+def test_triangulate_needs_poses():
+    f = sfm.Features(name="a", width=10, height=10)
+    with pytest.raises(InputError, match="known poses"):
+        sfm.triangulate_known_poses([f], sfm.Matches(names=["a"]), meta_for(["a"], (10, 10)), {})
+
+
+# ------------------------------------------------------------------------------------------
+# Real data: a quick pipeline on 6 temple views (a few seconds), then the slow runs
+# ------------------------------------------------------------------------------------------
+
+TEMPLE_SUBSET = [f"templeR{k:04d}" for k in range(13, 25)]  # 12 views, a gap-free arc
+
+
+def _extract_all(images, params):
+    return [sfm.extract_features(im, None, params) for im in images]
+
+
+@needs_data
+@pytest.mark.data
+def test_temple_quick_pipeline():
+    names = TEMPLE_SUBSET[:6]
+    images = [load_image(TEMPLE / f"{n}.png") for n in names]
+    feats = _extract_all(images, {})
+    lines: list[str] = []
+    matches = sfm.match_features(feats, {}, None, progress=lines.append)
+    assert lines[-1] == "matching 15/15 pairs"
+    assert (
+        matches.pair_ids.dtype == np.int32
+        and (matches.pair_ids[:, 0] < matches.pair_ids[:, 1]).all()
+    )
+    assert matches.offsets[-1] == len(matches.inliers)
+    assert (matches.config[np.diff(matches.offsets) > 0] == 3).all()  # UNCALIBRATED: no K
+    # Inlier matches index real keypoints and satisfy their fundamental matrix.
+    p = int(np.argmax(np.diff(matches.offsets)))
+    i, j = matches.pair_ids[p]
+    m = matches.pair(p)
+    x1 = np.hstack([feats[i].keypoints[m[:, 0], :2], np.ones((len(m), 1))])
+    x2 = np.hstack([feats[j].keypoints[m[:, 1], :2], np.ones((len(m), 1))])
+    Fx1 = x1 @ matches.F[p].T
+    d = np.abs(np.sum(x2 * Fx1, 1)) / np.linalg.norm(Fx1[:, :2], axis=1)
+    assert np.median(d) < 1.0
+    meta = temple_meta(names, with_k=False)
+    model = sfm.map_incremental(feats, matches, meta, {}, images=images, progress=lines.append)
+    assert model.registered.all(), model.notes
+    assert model.mean_reprojection_error_px < 1.0
+    assert model.points_rgb.any()
+    # obs_uv are in our convention: re-projection with our K reproduces them.
+    k = model.obs_view == 0
+    uv, _ = project(model.K[0], model.cam_from_world[0], model.points_xyz[model.obs_point[k]])
+    assert np.median(np.linalg.norm(uv - model.obs_uv[k], axis=1)) < 1.0
+    # Two camera groups: a known K held fixed for the first, a refined guess for the second.
+    mixed = temple_meta(names)
+    mixed.camera_group = ["a"] * 3 + ["b"] * 3
+    mixed.K[3:] = np.nan
+    model2 = sfm.map_incremental(feats, sfm.match_features(feats, {}, mixed.K), mixed, {})
+    assert model2.registered.all(), model2.notes
+    np.testing.assert_array_equal(model2.K[:3], mixed.K[:3])
+    assert model2.K[3, 0, 0] != model2.K[3, 1, 1] or model2.K[3, 0, 0] != 768.0  # refined
+    assert any("fixed only for the camera groups" in s for s in model2.notes)
+
+
+@needs_data
+@pytest.mark.data
+@pytest.mark.slow
+def test_temple_known_poses_triangulation():
+    par = sfm.read_middlebury_par(TEMPLE / "templeR_par.txt")
+    names = sorted(par)
+    assert len(names) == 47
+    images = [load_image(TEMPLE / f"{n}.png") for n in names]
+    meta = temple_meta(names)
+    t0 = time.perf_counter()
+    feats = _extract_all(images, {})
+    t1 = time.perf_counter()
+    matches = sfm.match_features(feats, {}, meta.K)
+    t2 = time.perf_counter()
+    model = sfm.triangulate_known_poses(feats, matches, meta, {}, images=images)
+    t3 = time.perf_counter()
+    lo, hi = TEMPLE_BOX[0] - 0.01, TEMPLE_BOX[1] + 0.01
+    inside = ((model.points_xyz >= lo) & (model.points_xyz <= hi)).all(1).mean()
+    print(
+        f"\ntemple known poses: extract {t1 - t0:.1f} s, match {t2 - t1:.1f} s "
+        f"({len(matches.pair_ids)} pairs, {(np.diff(matches.offsets) > 0).sum()} verified), "
+        f"triangulate {t3 - t2:.1f} s; {len(model.points_xyz)} points, "
+        f"{model.mean_reprojection_error_px:.3f} px, {inside:.1%} inside box + 1 cm"
+    )
+    assert model.registered.all() and model.metric
+    np.testing.assert_array_equal(model.cam_from_world, meta.cam_from_world)
+    assert len(model.points_xyz) > 3000
+    assert inside > 0.95
+    assert model.mean_reprojection_error_px < 1.0
+
+
+@needs_data
+@pytest.mark.data
+@pytest.mark.slow
+def test_temple_subset_mapping_against_par_poses():
+    images = [load_image(TEMPLE / f"{n}.png") for n in TEMPLE_SUBSET]
+    feats = _extract_all(images, {})
+    matches = sfm.match_features(feats, {}, None)
+    meta = temple_meta(TEMPLE_SUBSET, with_k=False)
+    t0 = time.perf_counter()
+    model = sfm.map_incremental(feats, matches, meta, {}, images=images)
+    dt = time.perf_counter() - t0
+    m = sfm.sfm_metrics(model, meta).values
+    print(
+        f"\ntemple 12 views, unknown K: {m['sfm.registered_views']}/12 registered in {dt:.1f} s, "
+        f"{m['sfm.points']} points, {m['sfm.mean_reprojection_error_px']:.3f} px, "
+        f"rmse_rel {m['sfm.camera_center_rmse_rel']:.2e}, "
+        f"rotation {m['sfm.rotation_error_deg']:.3f} deg "
+        f"(max {m['sfm.rotation_error_max_deg']:.3f}), f = {model.K[0, 0, 0]:.1f} px "
+        f"(par 1520.4 / 1525.9)"
+    )
+    assert m["sfm.registered_views"] == 12
+    assert m["sfm.camera_center_rmse_rel"] < 0.01
+    assert m["sfm.rotation_error_deg"] < 1.0
+    # With the par calibration held fixed.
+    meta_k = temple_meta(TEMPLE_SUBSET)
+    model_k = sfm.map_incremental(feats, sfm.match_features(feats, {}, meta_k.K), meta_k, {})
+    mk = sfm.sfm_metrics(model_k, meta_k).values
+    print(
+        f"temple 12 views, K fixed: {mk['sfm.registered_views']}/12, "
+        f"{mk['sfm.mean_reprojection_error_px']:.3f} px, rmse_rel "
+        f"{mk['sfm.camera_center_rmse_rel']:.2e}, rotation {mk['sfm.rotation_error_deg']:.3f} deg"
+    )
+    np.testing.assert_allclose(model_k.K, meta_k.K)
+    assert mk["sfm.registered_views"] == 12 and mk["sfm.rotation_error_deg"] < 1.0
+
+
+@needs_data
+@pytest.mark.data
+@pytest.mark.slow
+def test_mapping_is_deterministic():
+    images = [load_image(TEMPLE / f"{n}.png") for n in TEMPLE_SUBSET]
+    feats = _extract_all(images, {})
+    matches = sfm.match_features(feats, {}, None)
+    matches2 = sfm.match_features(feats, {"pairs_per_batch": 7}, None)
+    for key in ("pair_ids", "offsets", "inliers", "config", "F", "H"):
+        np.testing.assert_array_equal(getattr(matches, key), getattr(matches2, key))
+    meta = temple_meta(TEMPLE_SUBSET, with_k=False)
+    a = sfm.map_incremental(feats, matches, meta, {})
+    b = sfm.map_incremental(feats, matches, meta, {})
+    np.testing.assert_array_equal(a.registered, b.registered)
+    np.testing.assert_allclose(a.cam_from_world, b.cam_from_world, atol=1e-6)
+    np.testing.assert_allclose(a.points_xyz, b.points_xyz, atol=1e-6)
+    diff = np.nanmax(np.abs(a.cam_from_world - b.cam_from_world))
+    print(f"\ndeterminism: max pose difference {diff}")
+
+
+@needs_sceaux
+@pytest.mark.data
+@pytest.mark.slow
+def test_sceaux_castle_fixed_calibration(tmp_path):
+    paths = sorted(SCEAUX.glob("*.JPG"))
+    assert len(paths) == 11
+    images = [load_image(p) for p in paths]
+    K = sfm.read_k_txt(SCEAUX / "K.txt")
+    n = len(images)
+    meta = meta_for(
+        [im.name for im in images], images[0].size, K=np.repeat(K[None], n, 0), fixed=True
+    )
+    params = {"max_image_size": 1600}
+    t0 = time.perf_counter()
+    feats = _extract_all(images, params)
+    t1 = time.perf_counter()
+    matches = sfm.match_features(feats, params, meta.K)
+    t2 = time.perf_counter()
+    model = sfm.map_incremental(feats, matches, meta, params, images=images)
+    t3 = time.perf_counter()
+    print(
+        f"\nsceaux (cap 1600): extract {t1 - t0:.1f} s "
+        f"({np.mean([len(f.keypoints) for f in feats]):.0f} kp/view), match {t2 - t1:.1f} s, "
+        f"map {t3 - t2:.1f} s; "
+        f"{int(model.registered.sum())}/11 registered, {len(model.points_xyz)} points, "
+        f"{model.mean_reprojection_error_px:.3f} px"
+    )
+    assert model.registered.all(), model.notes
+    np.testing.assert_allclose(model.K, meta.K)  # held fixed
+    assert model.mean_reprojection_error_px < 1.5
+    sfm.write_colmap_text(model, tmp_path / "sparse")
+    back = sfm.read_colmap_text_model(tmp_path / "sparse")
+    np.testing.assert_allclose(back[images[0].name][0], K, atol=1e-6)
+    sfm.write_points_ply(model.points_xyz, model.points_rgb, tmp_path / "points.ply")
