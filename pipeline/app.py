@@ -16,9 +16,10 @@ import traceback
 from pathlib import Path
 
 from pipeline.explain import format_table, plan_table
-from pipeline.graph import GraphBuilder, PlanError, build_graph
+from pipeline.graph import GraphBuilder, PlanError, PlanIncomplete
 from pipeline.runner import TaskFailed, run_graph
 from pipeline.store import Store
+from tasks.artifacts import InputError
 
 log = logging.getLogger("pipeline")
 
@@ -60,16 +61,37 @@ def run(config: dict, run_dir: Path) -> dict:
     (run_dir / "error.log").unlink(missing_ok=True)  # from an earlier run in the same folder
     t0 = time.perf_counter()
     store = Store(config["cache"]["root"])
+    cluster = config.get("cluster", {})
+    dry = bool(config.get("dry_run"))
+    holder: dict = {}
+
+    def executor(nodes):  # runs data-dependent parts of the plan while planning
+        return run_graph(holder["g"], store, cluster, nodes)
+
     try:
-        g = build_graph(config)
-    except PlanError as exc:
+        g = GraphBuilder(config=config, executor=None if dry else executor, store=store)
+        holder["g"] = g
+        incomplete = None
+        try:
+            g.plan_all()
+        except PlanIncomplete as exc:
+            incomplete = exc.node
+    except (PlanError, InputError) as exc:
         raise RunError(f"Cannot build the task graph: {exc}") from exc
+    except TaskFailed as exc:
+        (run_dir / "error.log").write_text(exc.tb)
+        raise RunError(exc.paragraph()) from exc
     plan_seconds = time.perf_counter() - t0
     log.info("planned %d tasks in %.2f s (cache: %s)", len(g.nodes), plan_seconds, store.url)
 
-    if config.get("dry_run"):
+    if dry:
         rows = plan_table(g, store)
         print(format_table(rows))
+        if incomplete is not None:
+            print(
+                f"The plan stops here: later tasks depend on the result of {incomplete.label}, "
+                "which is not computed yet (run without dry_run=true to compute it)."
+            )
         manifest = {"dry_run": True, "tasks": rows, "config": config}
         write_json(run_dir / "plan.json", manifest)
         return manifest
@@ -77,10 +99,13 @@ def run(config: dict, run_dir: Path) -> dict:
     manifest = {"tasks": [], "exports": {}, "config": config}
     failure = None
     try:
-        records = run_graph(g, store, config.get("cluster", {}))
+        records = run_graph(g, store, cluster)
     except TaskFailed as exc:
         failure = exc
         records = {}
+    for key, rec in g.records.items():  # computed while planning: keep that status
+        if rec.get("status") == "computed":
+            records[key] = rec
     for key, node in g.nodes.items():
         rec = records.get(key)
         entry = {"name": node.label, "task": node.name, "stage": node.stage, "key": key}

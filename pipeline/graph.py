@@ -22,6 +22,14 @@ class PlanError(Exception):
     """The configuration does not describe a valid graph."""
 
 
+class PlanIncomplete(Exception):
+    """Planning needs a result that is not computed yet (raised only in dry runs)."""
+
+    def __init__(self, node: Node):
+        super().__init__(node.label)
+        self.node = node
+
+
 @dataclass(frozen=True, eq=False)
 class Node:
     """One task: a pure function applied to its params, upstream results and files."""
@@ -71,7 +79,12 @@ class GraphBuilder:
     """Collects the nodes declared by the planners of one run."""
 
     config: dict  # the whole resolved config (plain data)
+    # Computes a list of nodes (and their ancestors) now and returns their records; None in
+    # dry runs, where :meth:`value` can only read results that are already cached.
+    executor: Callable | None = None
+    store: object | None = None
     nodes: dict = field(default_factory=dict)  # key -> Node, in declaration order
+    records: dict = field(default_factory=dict)  # key -> record of tasks run while planning
     labels: dict = field(default_factory=dict)  # label -> key
     _outputs: dict = field(default_factory=dict)
     _planning: list = field(default_factory=list)
@@ -156,6 +169,30 @@ class GraphBuilder:
         self.labels[label] = key
         return node
 
+    def value(self, node: Node):
+        """The artifact of ``node``, computed now if needed.
+
+        For plans whose shape depends on data: e.g. one depth-map task per reference view with
+        that view's chosen source views as params, so that changing the selection for one view
+        changes only that view's key.  In a dry run an uncomputed node raises PlanIncomplete.
+        """
+        if self.store is None:
+            raise PlanError(f"{node.label}: value() needs a store")
+        if not self.store.exists(node.key):
+            if self.executor is None:
+                raise PlanIncomplete(node)
+            needed, stack = {}, [node]
+            while stack:
+                n = stack.pop()
+                if n.key not in needed:
+                    needed[n.key] = n
+                    stack.extend(n.upstream())
+            order = [self.nodes[k] for k in self.nodes if k in needed]
+            for key, rec in self.executor(order).items():
+                if self.records.get(key, {}).get("status") != "computed":
+                    self.records[key] = rec
+        return self.store.read(node.key)
+
     # -- used by the engine --------------------------------------------------------------
     def plan_all(self) -> None:
         """Plan every configured stage (sections of the config that have an ``impl``)."""
@@ -167,7 +204,7 @@ class GraphBuilder:
         return {k: file_hash(p) for k, p in node.files.items()}
 
 
-def build_graph(config: dict) -> GraphBuilder:
-    g = GraphBuilder(config=config)
+def build_graph(config: dict, executor: Callable | None = None, store=None) -> GraphBuilder:
+    g = GraphBuilder(config=config, executor=executor, store=store)
     g.plan_all()
     return g

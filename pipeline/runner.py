@@ -153,9 +153,10 @@ def index_entry(node: Node, g: GraphBuilder) -> dict:
     }
 
 
-def specs(g: GraphBuilder, store: Store) -> dict[str, TaskSpec]:
+def specs(g: GraphBuilder, store: Store, nodes: list[Node]) -> dict[str, TaskSpec]:
     out = {}
-    for key, node in g.nodes.items():
+    for node in nodes:
+        key = node.key
         out[key] = TaskSpec(
             key=key,
             name=node.name,
@@ -172,17 +173,21 @@ def specs(g: GraphBuilder, store: Store) -> dict[str, TaskSpec]:
     return out
 
 
-def dask_graph(g: GraphBuilder, store: Store) -> dict:
-    sp = specs(g, store)
-    return {
-        key: (execute, sp[key], *[u.key for u in node.upstream()]) for key, node in g.nodes.items()
-    }
+def dask_graph(g: GraphBuilder, store: Store, nodes: list[Node] | None = None) -> dict:
+    nodes = list(g.nodes.values()) if nodes is None else nodes
+    sp = specs(g, store, nodes)
+    return {node.key: (execute, sp[node.key], *[u.key for u in node.upstream()]) for node in nodes}
 
 
-def run_graph(g: GraphBuilder, store: Store, cluster: dict) -> dict[str, dict]:
-    """Execute every node; return records by key.  Raises TaskFailed on the first failure."""
-    dsk = dask_graph(g, store)
-    keys = list(g.nodes)
+def run_graph(
+    g: GraphBuilder, store: Store, cluster: dict, nodes: list[Node] | None = None
+) -> dict[str, dict]:
+    """Execute ``nodes`` (default: all, in a closed sub-graph); return records by key.
+
+    Raises TaskFailed on the first failure.
+    """
+    dsk = dask_graph(g, store, nodes)
+    keys = list(dsk)
     total = len(keys)
     if not keys:
         return {}

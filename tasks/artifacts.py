@@ -111,3 +111,54 @@ class Metrics(Artifact):
     """Flat dotted metric names to numbers (merged into ``metrics.json``)."""
 
     values: dict = field(default_factory=dict)
+
+
+@dataclass
+class ViewSelection(Artifact):
+    """``views``: which views a run uses, and for each reference view its source views.
+
+    Indexed by the views of the SfM model (``names``, dataset order).  ``sources[i]`` lists
+    source view indices best first, padded with -1; ``scores[i]`` their global scores.
+    ``depth_min_m[i]`` / ``depth_max_m[i]``: z-depth range of the SfM points seen by view i
+    (model units; "_m" when metric), NaN when view i is not registered.
+    """
+
+    names: list  # [N]
+    used: np.ndarray = _empty(0, dtype=bool)  # (N,) the run's subset (views.subset)
+    sources: np.ndarray = _empty(0, 0, dtype=np.int32)  # (N, k)
+    scores: np.ndarray = _empty(0, 0)  # (N, k)
+    depth_min_m: np.ndarray = _empty(0)  # (N,)
+    depth_max_m: np.ndarray = _empty(0)  # (N,)
+
+
+@dataclass
+class DepthMap(Artifact):
+    """One view's depth (``densify``, ``stereo``, ``depth_camera``), in the SfM model frame."""
+
+    name: str
+    depth_z_m: np.ndarray = _empty(0, 0, dtype=np.float32)  # (H, W) z-depth, NaN: unknown
+    confidence: np.ndarray = _empty(0, 0, dtype=np.float32)  # (H, W) in [0, 1]
+    normals_cam: np.ndarray = _empty(0, 0, 3, dtype=np.float32)  # (H, W, 3) or empty
+    K: np.ndarray = _empty(3, 3)  # (3, 3) of the depth map's pixel grid (our convention)
+    cam_from_world: np.ndarray = _empty(3, 4)  # (3, 4)
+    sources: list = field(default_factory=list)  # names of the views it was computed from
+    units: str = "model"  # "m" when the reconstruction is metric
+    method: str = ""
+
+
+@dataclass
+class PointCloud(Artifact):
+    """A dense point cloud (``densify=pmvs``, ``fuse``), in the SfM model frame.
+
+    Visibility: point ``p`` is seen by views ``vis_views[vis_offsets[p]:vis_offsets[p + 1]]``.
+    """
+
+    points_xyz: np.ndarray = _empty(0, 3, dtype=np.float32)  # (P, 3)
+    normals: np.ndarray = _empty(0, 3, dtype=np.float32)  # (P, 3) unit, or (0, 3)
+    colors: np.ndarray = _empty(0, 3, dtype=np.uint8)  # (P, 3)
+    score: np.ndarray = _empty(0, dtype=np.float32)  # (P,) e.g. mean NCC or view count
+    source: np.ndarray = _empty(0, dtype=np.int8)  # (P,) 0 MVS, 1 depth camera, 2 stereo
+    vis_offsets: np.ndarray = _empty(1, dtype=np.int64)  # (P + 1,)
+    vis_views: np.ndarray = _empty(0, dtype=np.int32)  # view indices (SfM model order)
+    names: list = field(default_factory=list)  # view names the indices refer to
+    units: str = "model"

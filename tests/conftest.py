@@ -19,11 +19,15 @@ def needs_data(name: str):
 
 
 def cli(*args: str, timeout: float = 900, env: dict | None = None, check: bool = True):
-    """Run ``python -m pipeline ARGS`` from the repository root; returns the process."""
+    """Run ``python -m pipeline ARGS`` from the repository root.
+
+    Returns the finished process; ``.stdout`` holds stdout and stderr interleaved.
+    """
     proc = subprocess.run(
         [sys.executable, "-m", "pipeline", *args],
         cwd=REPO,
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,  # Hydra logs to stdout; keep one stream in order
         text=True,
         timeout=timeout,
         env={**os.environ, **(env or {})},
@@ -31,7 +35,6 @@ def cli(*args: str, timeout: float = 900, env: dict | None = None, check: bool =
     if check and proc.returncode != 0:
         raise AssertionError(
             f"pipeline {' '.join(args)} exited {proc.returncode}\n{proc.stdout[-4000:]}"
-            f"\n{proc.stderr[-4000:]}"
         )
     return proc
 

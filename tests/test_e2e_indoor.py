@@ -50,7 +50,7 @@ def test_indoor_run_folder_and_sfm_accuracy(indoor):
     st = statuses(man)
     assert sum(n.startswith("sfm.extract[") for n in st) == 24
     assert sum(n.startswith("ingest.image[") for n in st) == 24
-    assert "computing sfm.map-" in proc.stderr and "Traceback" not in proc.stderr
+    assert "computing sfm.map-" in proc.stdout and "Traceback" not in proc.stdout
 
 
 def test_rerun_is_all_cached(indoor):
@@ -59,7 +59,7 @@ def test_rerun_is_all_cached(indoor):
     st = statuses(manifest(run_dir))
     assert set(st.values()) == {"cached"}, {k: v for k, v in st.items() if v != "cached"}
     assert metrics(run_dir) == metrics(first)
-    assert "cache hit sfm.map-" in proc.stderr
+    assert "cache hit sfm.map-" in proc.stdout
 
 
 def test_matching_option_reruns_matching_and_what_follows_only(indoor):
@@ -85,7 +85,7 @@ def test_dry_run_names_the_changed_value(indoor):
 def test_misspelt_key_fails_at_compose_time(tmp_path):
     proc = cli("+experiment=indoor", "sfm.max_ratoi=0.7", f"hydra.run.dir={tmp_path}", check=False)
     assert proc.returncode != 0
-    assert "max_ratoi" in proc.stderr
+    assert "max_ratoi" in proc.stdout
     assert not (tmp_path / "run.json").exists()
 
 
@@ -133,15 +133,15 @@ def test_kill_then_resume_equals_clean_run(tmp_path, small_clean):
     proc = subprocess.Popen(
         cmd,
         cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
         text=True,
         start_new_session=True,
     )
     # Kill in the middle of the per-view feature extraction (some views done, some not).
     seen = 0
     deadline = time.monotonic() + 300
-    for line in proc.stderr:
+    for line in proc.stdout:
         if "done sfm.extract[" in line:
             seen += 1
             if seen == 3:
@@ -163,6 +163,7 @@ def test_kill_then_resume_equals_clean_run(tmp_path, small_clean):
 
 def test_two_runs_at_once_on_one_cache(tmp_path, small_clean):
     cache = tmp_path / "cache"
+    logs = [open(tmp_path / f"r{i}.log", "w") for i in range(2)]  # noqa: SIM115
     procs = [
         subprocess.Popen(
             [
@@ -174,16 +175,19 @@ def test_two_runs_at_once_on_one_cache(tmp_path, small_clean):
                 f"hydra.run.dir={tmp_path / f'r{i}'}",
             ],
             cwd=REPO,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
+            stdout=logs[i],
+            stderr=subprocess.STDOUT,
         )
         for i in range(2)
     ]
-    errs = [p.communicate(timeout=900)[1] for p in procs]
-    assert [p.returncode for p in procs] == [0, 0], errs
+    codes = [p.wait(timeout=900) for p in procs]
+    for f in logs:
+        f.close()
+    assert codes == [0, 0], [(tmp_path / f"r{i}.log").read_text()[-3000:] for i in range(2)]
     m0, m1 = metrics(tmp_path / "r0"), metrics(tmp_path / "r1")
     assert m0 == m1 == metrics(small_clean)
+    assert _sparse_points(tmp_path / "r0") == _sparse_points(tmp_path / "r1")
+    assert not list((cache / "tmp").iterdir())
 
 
 def test_distributed_cluster_gives_same_keys_and_results(tmp_path, small_clean):

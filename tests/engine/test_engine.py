@@ -194,3 +194,21 @@ def test_schedulers_give_same_keys_and_results(tmp_path, kind):
     ma = json.loads((tmp_path / "ra" / "metrics.json").read_text())
     mb = json.loads((tmp_path / "rb" / "metrics.json").read_text())
     assert ma == mb
+
+
+def test_data_dependent_plan_computes_what_it_needs_while_planning(tmp_path, capsys):
+    root = tmp_path / "cache"
+    cfg = toy.config(root) | {"sfm": {"impl": "tests.engine.toy:plan_dynamic", "threshold": 4.5}}
+    dry = run(cfg | {"dry_run": True}, tmp_path / "dry")
+    assert "The plan stops here" in capsys.readouterr().out
+    assert not any(Store(root).exists(r["key"]) for r in dry["tasks"])
+    m = run(cfg, tmp_path / "r1")
+    st = statuses(m)
+    # values 3*k + item: item 2 reaches 5 > 4.5, items 0 and 1 do not
+    assert set(k for k in st if k.startswith("toy.big")) == {"toy.big[2]"}
+    assert st["toy.source[0]"] == "computed" and st["toy.big[2]"] == "computed"
+    dry = run(cfg | {"dry_run": True}, tmp_path / "dry2")
+    assert {r["status"] for r in dry["tasks"]} == {"cached"}
+    m = run(cfg | {"sfm": cfg["sfm"] | {"threshold": 3.5}}, tmp_path / "r2")
+    st = statuses(m)
+    assert st["toy.big[1]"] == "computed" and st["toy.big[2]"] == "cached"

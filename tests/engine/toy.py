@@ -90,3 +90,23 @@ def config(cache_root, **overrides) -> dict:
         section, key = dotted.split("__")
         cfg[section][key] = value
     return cfg
+
+
+def plan_dynamic(cfg: dict, g) -> dict:
+    """A data-dependent plan: one task per item whose value exceeds a threshold."""
+    items = g.stage("dataset")["items"]
+    big = []
+    for node in items:
+        art = g.value(node)  # computed now if needed
+        if np.nanmax(art.values) > cfg["threshold"]:
+            big.append(
+                g.task(
+                    total,
+                    name="toy.big",
+                    version="1",
+                    params={"offset": 0.0},
+                    inputs={"items": [node]},
+                    label=f"toy.big[{art.item}]",
+                )
+            )
+    return {"big": big}
