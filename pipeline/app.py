@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import time
 import traceback
@@ -52,6 +53,20 @@ def collect_exports(g: GraphBuilder, store: Store, run_dir: Path) -> tuple[dict,
                 raise RunError(f"two tasks export {name!r}: {exports[name]} and {rel}")
             exports[name] = str(rel)
     return exports, metrics
+
+
+def _link_latest(run_dir: Path) -> None:
+    """Point ``outputs/latest`` at a run folder under ``outputs/runs`` (atomic replace)."""
+    if run_dir.parent.name != "runs":
+        return
+    link = run_dir.parent.parent / "latest"
+    tmp = link.with_name(f".latest.{os.getpid()}")
+    try:
+        tmp.unlink(missing_ok=True)
+        tmp.symlink_to(run_dir.resolve(), target_is_directory=True)
+        os.replace(tmp, link)
+    except OSError:  # e.g. a file system without symlinks: the log names the folder anyway
+        tmp.unlink(missing_ok=True)
 
 
 def run(config: dict, run_dir: Path) -> dict:
@@ -131,6 +146,7 @@ def run(config: dict, run_dir: Path) -> dict:
     manifest["exports"] = exports
     manifest["seconds"] = round(time.perf_counter() - t0, 3)
     write_json(run_dir / "run.json", manifest)
+    _link_latest(run_dir)
     n_computed = sum(t["status"] == "computed" for t in manifest["tasks"])
     log.info(
         "%d tasks (%d computed, %d cached) in %.1f s; run folder: %s",

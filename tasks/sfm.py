@@ -1352,7 +1352,7 @@ def read_colmap_text_model(
 # Stage wiring: config schemas and planners (declarative; the engine runs the tasks)
 # ------------------------------------------------------------------------------------------
 
-VERSION = {"extract": "1", "match": "1", "map": "1", "triangulate": "1", "metrics": "1"}
+VERSION = {"extract": "1", "match": "1", "map": "1", "triangulate": "1", "metrics": "2"}
 
 _KEYS = list(DEFAULT_PARAMS)
 # Which task reads which keys: a matching option must not re-extract features.
@@ -1398,7 +1398,9 @@ def _triangulate_task(params, features, matches, meta, images, progress=None) ->
 
 
 def _metrics_task(params: dict, model: SparseModel, meta: DatasetMeta) -> Metrics:
-    return sfm_metrics(model, meta)
+    metrics = sfm_metrics(model, meta)
+    metrics.values["sfm.metric_scale"] = int(bool(model.metric))  # 1: metres, 0: arbitrary
+    return metrics
 
 
 def export_model(model: SparseModel, run_dir: Path) -> dict:

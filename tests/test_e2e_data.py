@@ -35,10 +35,11 @@ def test_sceaux_registers_all_11(tmp_path):
     m = metrics(run_dir)
     assert m["sfm.registered_views"] == 11 and m["sfm.total_views"] == 11
     assert m["sfm.mean_reprojection_error_px"] < 1.5
-    # the calibration from K.txt was held fixed (COLMAP convention: +0.5)
+    # the calibration from K.txt was held fixed; the text model has COLMAP's +0.5 pixel centres
     cams = (run_dir / "sparse" / "cameras.txt").read_text().splitlines()
-    params = [ln.split() for ln in cams if ln and not ln.startswith("#")][0]
-    assert float(params[4]) == pytest.approx(2905.88 * 1600 / 2832, rel=1e-6)
+    cam = [ln.split() for ln in cams if ln and not ln.startswith("#")][0]
+    assert cam[1] == "PINHOLE" and cam[2:4] == ["2832", "2128"]
+    assert [float(v) for v in cam[4:8]] == pytest.approx([2905.88, 2905.88, 1416.5, 1064.5])
 
 
 @needs_data("temple_ring")
