@@ -6,6 +6,7 @@ defaults:
   - dataset: indoor      # indoor (built-in synthetic room) | folder (your photos)
   - ingest: default      # decode + validate images once, per image
   - sfm: colmap          # colmap (pycolmap incremental SfM) | known_poses (given cameras)
+  - stereo: null         # sgbm: depth from the dataset's rectified stereo pairs
   - cluster: threads     # threads | processes | distributed
   - _self_
 
