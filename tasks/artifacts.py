@@ -129,6 +129,12 @@ class ViewSelection(Artifact):
     scores: np.ndarray = _empty(0, 0)  # (N, k)
     depth_min_m: np.ndarray = _empty(0)  # (N,)
     depth_max_m: np.ndarray = _empty(0)  # (N,)
+    # Region of interest (dataset roi_min / roi_max, frame of the known poses), mapped to the
+    # model frame: a model point X is inside when lo <= roi_from_model @ [X, 1] <= hi.
+    roi_from_model: np.ndarray = _empty(0, 4)  # (3, 4) similarity [s R | t], or (0, 4): none
+    roi_min: list | None = None  # [3] box corner in the roi frame, or None
+    roi_max: list | None = None
+    units: str = "model"  # "m" when the SfM model is metric
 
 
 @dataclass

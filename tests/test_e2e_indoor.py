@@ -15,8 +15,10 @@ from tests.conftest import REPO, cli, manifest, metrics, statuses
 
 pytestmark = pytest.mark.slow
 
+# These tests are about the engine and SfM; the dense stages have their own end-to-end tests.
+SFM_ONLY = ["+experiment=indoor", "views=null", "densify=null", "fuse=null"]
 # A smaller scene for the engine behaviours (kill, concurrency, clusters, sweeps).
-SMALL = ["+experiment=indoor", "dataset.n_views=12"]
+SMALL = [*SFM_ONLY, "dataset.n_views=12"]
 UPSTREAM = ("dataset.", "ingest.", "sfm.extract")
 
 
@@ -29,7 +31,7 @@ def _run(tmp: Path, name: str, *args: str, cache: Path | None = None, **kw):
 @pytest.fixture(scope="module")
 def indoor(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("indoor")
-    run_dir, proc = _run(tmp, "first", "+experiment=indoor")
+    run_dir, proc = _run(tmp, "first", *SFM_ONLY)
     return tmp, run_dir, proc
 
 
@@ -55,7 +57,7 @@ def test_indoor_run_folder_and_sfm_accuracy(indoor):
 
 def test_rerun_is_all_cached(indoor):
     tmp, first, _ = indoor
-    run_dir, proc = _run(tmp, "again", "+experiment=indoor")
+    run_dir, proc = _run(tmp, "again", *SFM_ONLY)
     st = statuses(manifest(run_dir))
     assert set(st.values()) == {"cached"}, {k: v for k, v in st.items() if v != "cached"}
     assert metrics(run_dir) == metrics(first)
@@ -64,7 +66,7 @@ def test_rerun_is_all_cached(indoor):
 
 def test_matching_option_reruns_matching_and_what_follows_only(indoor):
     tmp, _, _ = indoor
-    run_dir, _ = _run(tmp, "ratio", "+experiment=indoor", "sfm.max_ratio=0.75")
+    run_dir, _ = _run(tmp, "ratio", *SFM_ONLY, "sfm.max_ratio=0.75")
     st = statuses(manifest(run_dir))
     assert st["sfm.match"] == "computed" and st["sfm.map"] == "computed"
     assert st["sfm.metrics"] == "computed"
@@ -74,7 +76,7 @@ def test_matching_option_reruns_matching_and_what_follows_only(indoor):
 
 def test_dry_run_names_the_changed_value(indoor):
     tmp, _, _ = indoor
-    run_dir, proc = _run(tmp, "dry", "+experiment=indoor", "sfm.max_ratio=0.7", "dry_run=true")
+    run_dir, proc = _run(tmp, "dry", *SFM_ONLY, "sfm.max_ratio=0.7", "dry_run=true")
     assert (
         "config max_ratio: 0.8 -> 0.7" in proc.stdout
         or "config max_ratio: 0.75 -> 0.7" in proc.stdout

@@ -5,6 +5,9 @@
 defaults:
   - override /dataset: folder
   - override /sfm: known_poses
+  - override /views: default
+  - override /densify: planesweep
+  - override /fuse: depth
 
 experiment: temple_known_poses
 dataset:

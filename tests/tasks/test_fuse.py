@@ -1,0 +1,249 @@
+"""Tests of tasks.fuse: fusion of synthetic depth maps, PLY export, metrics; e2e runs (slow)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from tasks import fuse
+from tasks.artifacts import DatasetMeta, DepthMap, InputError, PointCloud, SparseModel
+from tasks.geometry import camera_center, intrinsics, look_at
+from tests.conftest import needs_data
+
+W, H = 160, 120
+K = intrinsics(140.0, 140.0, 79.5, 59.5)
+TEMPLE_BOX = (
+    np.array([-0.023121, -0.038009, -0.091940]),
+    np.array([0.078626, 0.121636, -0.017395]),
+)
+
+
+def plane_depth(pose: np.ndarray, height: float = 0.0):
+    """Z-depth (H, W) and camera-frame normals (H, W, 3) of the world plane z = height."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+    R = pose[:, :3]
+    c = camera_center(pose)
+    d = rays @ R  # world directions of unit-z rays
+    lam = (height - c[2]) / d[..., 2]
+    depth = np.where(lam > 0, lam, np.nan).astype(np.float32)
+    n_cam = R @ np.array([0.0, 0.0, 1.0])
+    n_cam = -n_cam if n_cam[2] > 0 else n_cam
+    normals = np.broadcast_to(n_cam, (H, W, 3)).astype(np.float32)
+    return depth, normals
+
+
+def views_of_plane(n: int = 3):
+    poses = [look_at([0.3 * k - 0.3, -0.1 * k, 1.0], [0.0, 0.0, 0.0]) for k in range(n)]
+    maps, colours = [], []
+    for k, P in enumerate(poses):
+        depth, normals = plane_depth(P)
+        maps.append(
+            DepthMap(
+                name=f"v{k}",
+                depth_z_m=depth,
+                confidence=np.ones((H, W), np.float32),
+                normals_cam=normals,
+                K=K,
+                cam_from_world=P,
+                units="m",
+            )
+        )
+        colours.append(np.full((H, W, 3), 40 * (k + 1), np.uint8))
+    return maps, colours, poses
+
+
+def test_fused_points_lie_on_the_plane_with_normals_and_colours():
+    maps, colours, _ = views_of_plane()
+    cloud = fuse.fuse_depth_maps(maps, colours, {"min_views": 2})
+    assert isinstance(cloud, PointCloud) and len(cloud.points_xyz) > 1000
+    assert np.abs(cloud.points_xyz[:, 2]).max() < 1e-5
+    assert np.allclose(cloud.normals[:, 2], 1.0, atol=1e-4)  # world +z, towards the cameras
+    assert cloud.colors.min() >= 40 and cloud.colors.max() <= 120
+    assert np.all(cloud.score >= 2) and cloud.units == "m"
+    # visibility lists are well formed and name depth-map indices
+    off = cloud.vis_offsets
+    assert off[0] == 0 and off[-1] == len(cloud.vis_views) and np.all(np.diff(off) >= 1)
+    assert set(np.unique(cloud.vis_views)) <= {0, 1, 2}
+    # a voxel holds one point: spacing about the voxel (one pixel footprint)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(cloud.points_xyz).query(cloud.points_xyz, k=2)
+    assert np.median(d[:, 1]) > 0.5 * np.median(maps[0].depth_z_m) / K[0, 0]
+
+
+def test_min_views_drops_what_only_one_map_sees():
+    maps, colours, _ = views_of_plane(2)
+    lonely = maps[0].depth_z_m.copy()
+    maps[1].depth_z_m[:] = np.nan  # the second map sees nothing
+    assert len(fuse.fuse_depth_maps(maps, colours, {"min_views": 2}).points_xyz) == 0
+    one = fuse.fuse_depth_maps(maps, colours, {"min_views": 1})
+    assert len(one.points_xyz) > 0.5 * np.isfinite(lonely).sum() / 4
+    # a map that disagrees by 5 % is no support
+    maps, colours, _ = views_of_plane(2)
+    maps[1].depth_z_m *= 1.05
+    assert len(fuse.fuse_depth_maps(maps, colours, {"min_views": 2}).points_xyz) == 0
+
+
+def test_roi_and_voxel_size():
+    maps, colours, _ = views_of_plane()
+    roi = (
+        np.hstack([np.eye(3), np.zeros((3, 1))]),
+        np.array([-0.1, -0.1, -1]),
+        np.array([0.1, 0.1, 1]),
+    )
+    cloud = fuse.fuse_depth_maps(maps, colours, {}, roi=roi)
+    assert len(cloud.points_xyz) > 100
+    assert np.all(np.abs(cloud.points_xyz[:, :2]) <= 0.1 + 1e-6)
+    coarse = fuse.fuse_depth_maps(maps, colours, {"voxel_size": 0.02}, roi=roi)
+    assert len(coarse.points_xyz) <= 11 * 11 * 2
+    with pytest.raises(InputError):
+        fuse.fuse_depth_maps([], [], {})
+
+
+def test_pycolmap_fusion_on_the_same_maps():
+    maps, colours, _ = views_of_plane()
+    cloud = fuse.fuse_with_colmap(maps, colours, {"min_views": 2})
+    assert len(cloud.points_xyz) > 500
+    assert np.abs(cloud.points_xyz[:, 2]).max() < 2e-3
+
+
+def test_ply_has_normals_and_colours(tmp_path):
+    from tasks._o3d import import_open3d
+
+    maps, colours, _ = views_of_plane()
+    cloud = fuse.fuse_depth_maps(maps, colours, {})
+    path = tmp_path / "dense.ply"
+    fuse.write_cloud_ply(cloud, path)
+    head = path.read_bytes()[:400].decode("ascii", "replace")
+    assert "binary_little_endian" in head and "property float nx" in head
+    o3d = import_open3d()
+    pc = o3d.io.read_point_cloud(str(path))
+    assert len(pc.points) == len(cloud.points_xyz) and pc.has_normals() and pc.has_colors()
+    assert np.allclose(np.asarray(pc.points), cloud.points_xyz, atol=1e-6)
+    assert np.allclose(np.asarray(pc.colors) * 255, cloud.colors, atol=0.6)
+
+
+def test_dense_metrics_in_metres_after_alignment():
+    """A model frame at scale 0.5 of the ground truth: distances come out in metres."""
+    maps, colours, poses = views_of_plane()
+    s = 0.5  # model = 0.5 * ground truth
+    model_poses = np.stack([np.hstack([P[:, :3], s * P[:, 3:]]) for P in poses])
+    for dm, P in zip(maps, model_poses):
+        dm.depth_z_m = dm.depth_z_m * s
+        dm.cam_from_world = P
+        dm.units = "model"
+    cloud = fuse.fuse_depth_maps(maps, colours, {})
+    n = len(poses)
+    model = SparseModel(
+        names=[m.name for m in maps],
+        width=[W] * n,
+        height=[H] * n,
+        registered=np.ones(n, bool),
+        K=np.repeat(K[None], n, 0),
+        dist=np.zeros((n, 4)),
+        cam_from_world=model_poses,
+    )
+    verts = np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]], np.float64)
+    faces = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+    meta = DatasetMeta(
+        names=model.names,
+        width=[W] * n,
+        height=[H] * n,
+        camera_group=["default"] * n,
+        K=np.repeat(K[None], n, 0),
+        cam_from_world=np.stack(poses),
+        poses_known=True,
+        metric=True,
+        gt_vertices=verts,
+        gt_faces=faces,
+        gt_face_object=np.array([0, 0], np.int16),
+        gt_objects=[{"name": "floor", "textureless": False}],
+        roi_min=[-0.3, -0.3, -0.1],
+        roi_max=[0.3, 0.3, 0.1],
+    )
+    gt_depths = {dm.name: dm.depth_z_m / s for dm in maps}
+    m = fuse.dense_metrics(cloud, model, meta, maps, gt_depths, {"tau_m": 0.01})
+    assert m["dense.scale_to_gt"] == pytest.approx(2.0)
+    assert m["dense.accuracy_median_m"] < 1e-5
+    assert m["dense.depth_absrel"] < 1e-5 and m["dense.depth_within_1pct"] == 1.0
+    assert m["dense.floor.completeness"] > 0.9 and m["dense.textured.fscore"] > 0.9
+    assert m["dense.points"] == len(cloud.points_xyz) and m["dense.tau_m"] == 0.01
+
+
+# ------------------------------------------------------------------------------------------
+# End to end (slow): acceptance numbers on the built-in scene and on the temple
+# ------------------------------------------------------------------------------------------
+
+DENSE = ["views=default", "densify=planesweep", "fuse=depth"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sfm", ["colmap", "known_poses"])
+def test_indoor_textured_fscore_and_accuracy(tmp_path_factory, sfm):
+    from tests.conftest import cli, manifest, metrics
+
+    cache = tmp_path_factory.getbasetemp() / "dense_cache"  # scene and SfM once per session
+    run_dir = tmp_path_factory.mktemp(f"indoor_{sfm}")
+    t0 = time.perf_counter()
+    cli(
+        "+experiment=indoor",
+        f"sfm={sfm}",
+        *DENSE,
+        f"hydra.run.dir={run_dir}",
+        f"cache.root={cache}",
+    )
+    seconds = time.perf_counter() - t0
+    m = metrics(run_dir)
+    dense_s = sum(
+        t["seconds"]
+        for t in manifest(run_dir)["tasks"]
+        if t["task"].startswith(("densify.", "fuse.", "views."))
+    )
+    print(
+        f"\nindoor sfm={sfm}: textured F={m['dense.textured.fscore']:.3f} "
+        f"acc_med={1000 * m['dense.textured.accuracy_median_m']:.2f} mm "
+        f"compl={m['dense.textured.completeness']:.3f} points={m['dense.points']} "
+        f"AbsRel={m['dense.depth_absrel']:.4f} run {seconds:.0f} s, "
+        f"dense task-seconds {dense_s:.0f}"
+    )
+    assert m["dense.textured.fscore"] >= 0.85
+    assert m["dense.textured.accuracy_median_m"] <= 0.002
+    for obj in ("box", "cylinder", "sphere"):
+        assert m[f"dense.{obj}.fscore"] >= 0.85, obj
+    assert (run_dir / "dense.ply").is_file()
+
+
+def _temple_cloud(run_dir):
+    from pipeline.store import Store
+    from tests.conftest import manifest
+
+    man = manifest(run_dir)
+    key = next(t["key"] for t in man["tasks"] if t["name"] == "fuse.points")
+    return Store(man["config"]["cache"]["root"]).read(key).points_xyz.astype(np.float64)
+
+
+@pytest.mark.slow
+@needs_data("temple_ring")
+@pytest.mark.parametrize("roi", [False, True])
+def test_temple_points_in_the_bounding_box(tmp_path_factory, roi):
+    from tests.conftest import cli
+
+    cache = tmp_path_factory.getbasetemp() / "dense_cache"
+    run_dir = tmp_path_factory.mktemp(f"temple_{roi}")
+    args = ["+experiment=temple_known_poses", *DENSE]
+    if not roi:
+        args += ["dataset.roi_min=null", "dataset.roi_max=null"]
+    t0 = time.perf_counter()
+    cli(*args, f"hydra.run.dir={run_dir}", f"cache.root={cache}", timeout=1800)
+    seconds = time.perf_counter() - t0
+    X = _temple_cloud(run_dir)
+    lo, hi = TEMPLE_BOX
+    inside = np.all((X >= lo - 0.005) & (X <= hi + 0.005), axis=1)
+    print(f"\ntemple roi={roi}: {len(X)} points, {inside.sum()} in the box, {seconds:.0f} s")
+    if roi:
+        assert np.all((X >= lo - 1e-6) & (X <= hi + 1e-6), axis=1).mean() >= 0.99
+    else:
+        assert inside.sum() >= 300_000

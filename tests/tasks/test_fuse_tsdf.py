@@ -1,0 +1,195 @@
+"""fuse=tsdf: TSDF of a synthetic sphere, grid store / restore, end-to-end runs and caching."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tasks import fuse_tsdf as F
+from tasks.geometry import intrinsics, look_at
+from tests.conftest import DATA, needs_data
+
+W, H = 160, 120
+K = intrinsics(140.0, 140.0, (W - 1) / 2, (H - 1) / 2)
+R_SPHERE = 0.3
+PARAMS = {**F.DEFAULT_PARAMS, "voxel_size_m": 0.01, "block_count": 200}
+
+
+def _sphere_frames(n=8):
+    """z-depth of a sphere (centre 0, radius 0.3 m) from n cameras 1 m away."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    frames = []
+    for a in np.linspace(0, 2 * np.pi, n, endpoint=False):
+        eye = np.array([np.cos(a), np.sin(a), 0.4 * np.sin(3 * a)])
+        pose = look_at(eye, [0, 0, 0])
+        R, c = pose[:, :3], eye
+        d = d_cam @ R  # world directions with camera z = 1
+        b = np.einsum("hwc,c->hw", d, c)
+        aa = np.einsum("hwc,hwc->hw", d, d)
+        disc = b**2 - aa * (c @ c - R_SPHERE**2)
+        with np.errstate(invalid="ignore"):
+            t = (-b - np.sqrt(disc)) / aa  # ray parameter = z-depth (rays have z = 1)
+        z = np.where(disc > 0, t, np.nan).astype(np.float32)
+        rgb = np.full((H, W, 3), 200, np.uint8)
+        frames.append((z, K, pose, rgb))
+    return frames
+
+
+def _mesh(vbg, wt=1.0):
+    m = vbg.extract_triangle_mesh(weight_threshold=wt)
+    return m.vertex.positions.numpy(), m.triangle.indices.numpy()
+
+
+def test_sphere_mesh_within_a_voxel():
+    vbg = F.new_grid(0.01, 8, 200)  # small capacity: the hash map grows
+    assert F.integrate_frames(vbg, _sphere_frames(), PARAMS) == 8
+    V, Fc = _mesh(vbg)
+    assert len(Fc) > 5000
+    r = np.linalg.norm(V, axis=1)
+    assert np.abs(r - R_SPHERE).max() < 0.01  # within one voxel of the truth
+    assert np.abs(r - R_SPHERE).mean() < 0.002
+
+
+def test_chunked_integration_equals_one_pass():
+    frames = _sphere_frames()
+    one = F.new_grid(0.01, 8, 200)
+    F.integrate_frames(one, frames, PARAMS)
+    first = F.new_grid(0.01, 8, 200)
+    F.integrate_frames(first, frames[:3], PARAMS)
+    state = F.grid_state(first, 0.01, 8)
+    assert state.keys.shape[1] == 3 and state.tsdf.shape[1:] == (8, 8, 8, 1)
+    second = F.restore_grid(state, 200)
+    F.integrate_frames(second, frames[3:], PARAMS)
+    Va, Fa = _mesh(one)
+    Vb, Fb = _mesh(second)
+    assert len(Fa) == len(Fb)
+    np.testing.assert_allclose(np.sort(Va, axis=0), np.sort(Vb, axis=0), atol=1e-6)
+
+
+def test_chunk_and_surface_tasks(tmp_path):
+    class Frame:
+        def __init__(self, i, z, pose):
+            self.name, self.depth_z_m, self.K, self.cam_from_world = f"f{i}", z, K, pose
+
+    class Image:
+        ok, rgb = True, np.full((H * 2, W * 2, 3), 90, np.uint8)  # resized to the depth grid
+
+    frames = [Frame(i, z, pose) for i, (z, _, pose, _) in enumerate(_sphere_frames())]
+    s0 = F.chunk_task(PARAMS, frames[:4], [Image()] * 4)
+    s1 = F.chunk_task(PARAMS, frames[4:], [Image()] * 4, prev=s0)
+    assert s1.frames == [f"f{i}" for i in range(8)]
+    surf = F.surface_task(PARAMS, s1)
+    assert len(surf.faces) > 5000 and surf.units == "m"
+    assert np.abs(np.linalg.norm(surf.points, axis=1) - R_SPHERE).max() < 0.01
+    assert abs(int(np.median(surf.vertex_colors[:, 0])) - 90) <= 2
+    out = F.export_surface(surf, tmp_path)
+    assert (tmp_path / out["tsdf_mesh"]).stat().st_size > 0
+    from tasks._o3d import import_open3d
+
+    mesh = import_open3d().io.read_triangle_mesh(str(tmp_path / "tsdf_mesh.ply"))
+    assert len(mesh.triangles) == len(surf.faces)
+
+
+def _rgbd_config(path, cache, **dataset):
+    from tasks import dataset_rgbd as D
+
+    return {
+        "dataset": {
+            "impl": "tasks.dataset_rgbd:plan_rgbd",
+            **D.DEFAULT_PARAMS,
+            "path": str(path),
+            **dataset,
+        },
+        "ingest": {"impl": "tasks.ingest:plan_ingest", "max_size": None, "min_images": 1},
+        "fuse": {"impl": "tasks.fuse_tsdf:plan_tsdf", **F.DEFAULT_PARAMS, "chunk_frames": 2},
+        "cache": {"root": str(cache)},
+        "cluster": {"kind": "threads", "workers": 2},
+    }
+
+
+@pytest.mark.slow
+@needs_data("redwood_rgbd5")
+def test_redwood_tsdf_and_append_caching(tmp_path):
+    from pipeline.app import run
+    from tests.conftest import statuses
+
+    cache = tmp_path / "cache"
+    man = run(_rgbd_config(DATA / "redwood_rgbd5", cache, limit=3), tmp_path / "r3")
+    st = statuses(man)
+    assert st["fuse.tsdf_chunk[0]"] == "computed" and st["fuse.tsdf_chunk[1]"] == "computed"
+    man = run(_rgbd_config(DATA / "redwood_rgbd5", cache), tmp_path / "r5")
+    st = statuses(man)
+    # frames 0-2 are read and filtered once; chunk 0 (frames 0, 1) is reused
+    assert st["dataset.depth[00000]"] == "cached" and st["depth_camera.filter[00002]"] == "cached"
+    assert st["fuse.tsdf_chunk[0]"] == "cached"
+    assert st["fuse.tsdf_chunk[1]"] == "computed" and st["fuse.tsdf_chunk[2]"] == "computed"
+    from tasks._o3d import import_open3d
+
+    mesh = import_open3d().io.read_triangle_mesh(str(tmp_path / "r5" / "tsdf_mesh.ply"))
+    assert len(mesh.triangles) > 50000
+    assert (tmp_path / "r5" / "tsdf_points.ply").stat().st_size > 0
+
+
+@pytest.mark.slow
+@needs_data("livingroom1_micro")
+def test_livingroom_tsdf(tmp_path):
+    from pipeline.app import run
+
+    cfg = _rgbd_config(
+        DATA / "livingroom1_micro",
+        tmp_path / "cache",
+        fx=525,
+        fy=525,
+        cx=319.5,
+        cy=239.5,
+        stride=4,
+    )
+    cfg["fuse"]["chunk_frames"] = 20
+    man = run(cfg, tmp_path / "run")
+    assert man["exports"]["tsdf_mesh"] == "tsdf_mesh.ply"
+    from tasks._o3d import import_open3d
+
+    mesh = import_open3d().io.read_triangle_mesh(str(tmp_path / "run" / "tsdf_mesh.ply"))
+    assert len(mesh.triangles) > 100000
+
+
+def test_pipeline_on_synthetic_rgbd_sequence(tmp_path):
+    """dataset=rgbd + depth_camera (known poses) + fuse=tsdf through the engine; appending."""
+    import json
+
+    import cv2
+
+    from pipeline.app import run
+    from tasks import dataset_rgbd as D
+    from tasks import depth_camera as DC
+    from tests.conftest import statuses
+
+    seq = tmp_path / "seq"
+    (seq / "color").mkdir(parents=True)
+    (seq / "depth").mkdir()
+    frames = _sphere_frames(6)
+    for i, (z, _, _, rgb) in enumerate(frames):
+        cv2.imwrite(str(seq / "color" / f"{i:05d}.png"), rgb)
+        mm = np.where(np.isfinite(z), np.round(z * 1000), 0).astype(np.uint16)
+        cv2.imwrite(str(seq / "depth" / f"{i:05d}.png"), mm)
+    k = [K[0, 0], 0, 0, 0, K[1, 1], 0, K[0, 2], K[1, 2], 1]
+    (seq / "camera.json").write_text(json.dumps({"width": W, "height": H, "intrinsic_matrix": k}))
+    D.write_log_trajectory(seq / "trajectory.log", np.array([f[2] for f in frames]))
+    cfg = _rgbd_config(seq, tmp_path / "cache", limit=4)
+    cfg["depth_camera"] = {"impl": "tasks.depth_camera:plan_depth_camera", **DC.DEFAULT_PARAMS}
+    cfg["fuse"]["voxel_size_m"] = 0.01
+    man = run(cfg, tmp_path / "run4")
+    assert statuses(man)["depth_camera.scale"] == "computed"
+    cfg["dataset"]["limit"] = None
+    man = run(cfg, tmp_path / "run6")
+    st = statuses(man)
+    assert st["depth_camera.frame[00003]"] == "cached" and st["fuse.tsdf_chunk[1]"] == "cached"
+    assert st["fuse.tsdf_chunk[2]"] == "computed"
+    from tasks._o3d import import_open3d
+
+    mesh = import_open3d().io.read_triangle_mesh(str(tmp_path / "run6" / "tsdf_mesh.ply"))
+    r = np.linalg.norm(np.asarray(mesh.vertices), axis=1)
+    assert len(mesh.triangles) > 3000 and np.abs(r - R_SPHERE).max() < 0.012
+    m = json.loads((tmp_path / "run6" / "metrics.json").read_text())
+    assert m["scale.model_to_m"] == 1.0 and m["scale.frames"] == 6

@@ -1,0 +1,182 @@
+"""Tests of tasks.views: subsets, source ranking (score, spread), depth ranges, roi."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tasks import views
+from tasks.artifacts import DatasetMeta, InputError, SparseModel
+from tasks.geometry import intrinsics, look_at, project
+
+K = intrinsics(500.0, 500.0, 319.5, 239.5)
+
+
+def ring_model(n: int = 12, radius: float = 2.0, n_points: int = 3000, seed: int = 0):
+    """Cameras on a ring looking at the origin; points in a 0.6 m cube, observed where seen."""
+    rng = np.random.default_rng(seed)
+    poses = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        poses.append(look_at([radius * np.cos(a), radius * np.sin(a), 0.3], [0, 0, 0]))
+    poses = np.stack(poses)
+    pts = rng.uniform(-0.3, 0.3, (n_points, 3))
+    obs_v, obs_p, obs_uv = [], [], []
+    for i, P in enumerate(poses):
+        uv, z = project(K, P, pts)
+        centre = -P[:, :3].T @ P[:, 3]
+        # a point is "seen" when it is on the camera's side of the cube's centre
+        horizontal = np.array([centre[0], centre[1], 0.0])
+        facing = pts @ horizontal > 0.0
+        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480)
+        ok &= facing
+        idx = np.flatnonzero(ok)
+        obs_v.append(np.full(len(idx), i))
+        obs_p.append(idx)
+        obs_uv.append(uv[idx])
+    return SparseModel(
+        names=[f"v{k:02d}" for k in range(n)],
+        width=[640] * n,
+        height=[480] * n,
+        registered=np.ones(n, bool),
+        K=np.repeat(K[None], n, 0),
+        dist=np.zeros((n, 4)),
+        cam_from_world=poses,
+        points_xyz=pts,
+        points_rgb=np.zeros((n_points, 3), np.uint8),
+        points_error_px=np.zeros(n_points),
+        obs_view=np.concatenate(obs_v).astype(np.int32),
+        obs_point=np.concatenate(obs_p).astype(np.int32),
+        obs_uv=np.concatenate(obs_uv),
+        metric=True,
+    )
+
+
+def meta_of(model: SparseModel, roi=None, transform=None) -> DatasetMeta:
+    poses = np.asarray(model.cam_from_world).copy()
+    if transform is not None:  # known frame = s R model + t
+        s, R, t = transform
+        for i, P in enumerate(poses):
+            Rm, tm = P[:, :3], P[:, 3]
+            c = -Rm.T @ tm
+            c2 = s * R @ c + t
+            R2 = Rm @ R.T
+            poses[i] = np.hstack([R2, (-R2 @ c2)[:, None]])
+    return DatasetMeta(
+        names=list(model.names),
+        width=list(model.width),
+        height=list(model.height),
+        camera_group=["default"] * len(model.names),
+        K=np.asarray(model.K),
+        cam_from_world=poses,
+        poses_known=True,
+        metric=True,
+        roi_min=None if roi is None else list(roi[0]),
+        roi_max=None if roi is None else list(roi[1]),
+    )
+
+
+def test_subsets():
+    names = [f"v{k}" for k in range(10)]
+    reg = np.ones(10, bool)
+    reg[3] = False
+    assert views.resolve_subset(None, names, reg).sum() == 9
+    assert views.resolve_subset("all", names, reg).sum() == 9
+    four = views.resolve_subset(4, names, reg)
+    assert four.sum() == 4 and four[0] and four[9] and not four[3]
+    assert views.resolve_subset("4", names, reg).sum() == 4
+    assert views.resolve_subset(50, names, reg).sum() == 9
+    pick = views.resolve_subset(["v1", "v5", "v3"], names, reg)
+    assert np.flatnonzero(pick).tolist() == [1, 5]  # v3 not registered: skipped
+    with pytest.raises(InputError, match="not views of the model"):
+        views.resolve_subset(["v1", "nope"], names, reg)
+    with pytest.raises(InputError, match="at least 2"):
+        views.resolve_subset(1, names, reg)
+    with pytest.raises(InputError, match="all"):
+        views.resolve_subset("some", names, reg)
+
+
+def test_sources_are_near_neighbours_on_both_sides():
+    model = ring_model()
+    sel = views.select_views(model, {"num_sources": 2})
+    n = len(model.names)
+    for i in range(n):
+        src = [j for j in sel.sources[i] if j >= 0]
+        assert len(src) == 2
+        steps = sorted(((j - i + n // 2) % n) - n // 2 for j in src)
+        # one on each side of the reference, within two ring steps (30 deg each)
+        assert steps[0] < 0 < steps[1] and max(abs(s) for s in steps) <= 2, (i, src)
+        assert np.all(sel.scores[i, :2] > 0)
+    assert sel.sources.shape == (n, 2) and sel.used.all()
+
+
+def test_score_weights_angle_and_footprint():
+    model = ring_model(n=24)
+    used = np.ones(24, bool)
+    p = views._params({})
+    scores = views.pair_scores(model, used, p)
+    assert np.all(np.diag(scores) == 0)
+    # 15 deg neighbours saturate w_N; a tiny baseline is down-weighted by the angle term
+    assert scores[0, 1] > 0 and scores[0, 12] == 0  # opposite cameras share no points
+    tiny = ring_model(n=360, n_points=1500)
+    s2 = views.pair_scores(tiny, np.eye(360, dtype=bool)[0] | np.eye(360, dtype=bool)[1], p)
+    shared = len(
+        np.intersect1d(tiny.obs_point[tiny.obs_view == 0], tiny.obs_point[tiny.obs_view == 1])
+    )
+    assert 0 < s2[0, 1] < 0.05 * shared  # 1 deg apart: w_N about (1/10)^2
+    r = np.array([0.25, 0.5, 1.0, 1.5, 2.0, 4.0])
+    assert np.allclose(views._footprint_weight(r), [0.25, 0.5, 1.0, 1.0, 1.0, 0.5])
+
+
+def test_depth_ranges_cover_the_points():
+    model = ring_model()
+    sel = views.select_views(model, {"depth_percentiles": [0.0, 100.0], "depth_margin": 0.1})
+    for i in range(len(model.names)):
+        ids = model.obs_point[model.obs_view == i]
+        z = model.points_xyz[ids] @ model.cam_from_world[i, 2, :3] + model.cam_from_world[i, 2, 3]
+        assert sel.depth_min_m[i] == pytest.approx(z.min() / 1.1)
+        assert sel.depth_max_m[i] == pytest.approx(z.max() * 1.1)
+    assert sel.units == "m" and sel.roi_min is None
+
+
+def test_roi_clips_depth_ranges_and_is_mapped_to_the_model_frame():
+    model = ring_model()
+    roi = (np.array([-0.1, -0.1, -0.1]), np.array([0.1, 0.1, 0.1]))
+    full = views.select_views(model, {})
+    sel = views.select_views(model, {}, meta_of(model, roi))
+    assert np.allclose(sel.roi_from_model, np.hstack([np.eye(3), np.zeros((3, 1))]), atol=1e-9)
+    assert np.all(sel.depth_max_m <= full.depth_max_m + 1e-12)
+    assert np.all(sel.depth_max_m - sel.depth_min_m < full.depth_max_m - full.depth_min_m)
+    # the same box in a known frame that is a similarity of the model's
+    from tasks.geometry import compose
+
+    ang = np.radians(30)
+    R = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
+    s, t = 2.5, np.array([1.0, -2.0, 0.5])
+    box = (s * R @ roi[0] + t, s * R @ roi[1] + t)  # not axis aligned in general: use corners
+    lo, hi = np.minimum(*box), np.maximum(*box)
+    sel2 = views.select_views(model, {}, meta_of(model, (lo, hi), (s, R, t)))
+    A = sel2.roi_from_model
+    assert np.allclose(A, compose(s * R, t), atol=1e-9)
+    assert views.points_in_box(np.array([[0.0, 0.0, 0.0]]), A, lo, hi).all()
+    assert not views.points_in_box(np.array([[5.0, 0.0, 0.0]]), A, lo, hi).any()
+
+
+def test_roi_without_known_poses_is_ignored(caplog):
+    model = ring_model()
+    meta = meta_of(model, (np.full(3, -0.1), np.full(3, 0.1)))
+    meta.poses_known = False
+    sel = views.select_views(model, {}, meta)
+    assert sel.roi_min is None and "ignored" in caplog.text
+
+
+def test_bad_inputs():
+    model = ring_model()
+    model.registered[:] = False
+    model.registered[0] = True
+    with pytest.raises(InputError, match="at least 2"):
+        views.select_views(model, {})
+    with pytest.raises(ValueError, match="unknown views params"):
+        views.select_views(ring_model(), {"num_source": 3})
+    with pytest.raises(InputError, match="min must be < max"):
+        views.select_views(ring_model(), {}, meta_of(ring_model(), (np.ones(3), np.zeros(3))))
