@@ -37,3 +37,12 @@ def schema(name: str, impl: str, defaults: dict, keys=None) -> type:
         typ = float if _type_of(value) is float else _type_of(value)
         fields.append((key, typ, field))
     return dataclasses.make_dataclass(name, fields)
+
+
+def with_defaults(defaults: dict, params: dict | None, stage: str) -> dict:
+    """``defaults`` updated with ``params``; a key ``defaults`` lacks is a ValueError."""
+    params = dict(params or {})
+    unknown = sorted(set(params) - set(defaults))
+    if unknown:
+        raise ValueError(f"unknown {stage} params {unknown}; known: {sorted(defaults)}")
+    return {**defaults, **params}

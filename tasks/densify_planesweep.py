@@ -65,7 +65,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tasks._config import schema
+from tasks._config import schema, with_defaults
 from tasks.artifacts import DepthMap, ImageArtifact, InputError, SparseModel, ViewSelection
 
 log = logging.getLogger(__name__)
@@ -103,12 +103,7 @@ FILTER_KEYS += ["average_consistent"]
 
 
 def _params(params: dict | None) -> dict:
-    params = dict(params or {})
-    unknown = sorted(set(params) - set(DEFAULT_PARAMS))
-    if unknown:
-        raise ValueError(f"unknown densify params {unknown}; known: {sorted(DEFAULT_PARAMS)}")
-    out = dict(DEFAULT_PARAMS)
-    out.update(params)
+    out = with_defaults(DEFAULT_PARAMS, params, "densify")
     return out
 
 

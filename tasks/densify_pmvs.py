@@ -86,7 +86,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tasks._config import schema
+from tasks._config import schema, with_defaults
 from tasks.artifacts import (
     ImageArtifact,
     InputError,
@@ -150,12 +150,7 @@ GLOBAL_KEYS = [
 
 
 def _params(params: dict | None) -> dict:
-    params = dict(params or {})
-    unknown = sorted(set(params) - set(DEFAULT_PARAMS))
-    if unknown:
-        raise ValueError(f"unknown densify params {unknown}; known: {sorted(DEFAULT_PARAMS)}")
-    out = dict(DEFAULT_PARAMS)
-    out.update(params)
+    out = with_defaults(DEFAULT_PARAMS, params, "densify")
     if int(out["patch_size"]) < 3 or int(out["patch_size"]) % 2 == 0:
         raise InputError(f"densify.patch_size={out['patch_size']}: must be odd and >= 3")
     if int(out["cell_size"]) < 1:

@@ -73,7 +73,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks._config import schema
+from tasks._config import schema, with_defaults
 from tasks.artifacts import Artifact, DatasetMeta, DepthMap, InputError, Metrics, SparseModel
 from tasks.geometry import compose, umeyama
 
@@ -144,12 +144,7 @@ class FrameRegistration(Artifact):
 
 
 def resolve_params(params: dict | None) -> dict:
-    params = dict(params or {})
-    unknown = sorted(set(params) - set(DEFAULT_PARAMS))
-    if unknown:
-        raise ValueError(f"unknown depth_camera params {unknown}; known: {_KEYS}")
-    out = dict(DEFAULT_PARAMS)
-    out.update(params)
+    out = with_defaults(DEFAULT_PARAMS, params, "depth_camera")
     if out["registration"] not in ("auto", "known", "sfm"):
         raise InputError(f"depth_camera.registration={out['registration']!r}: auto|known|sfm")
     return out

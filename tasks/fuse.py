@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks._config import schema
+from tasks._config import schema, with_defaults
 from tasks.artifacts import (
     DatasetMeta,
     DepthMap,
@@ -73,12 +73,7 @@ EVAL_KEYS = ["tau_m", "eval_spacing_m", "eval_max_angle_deg", "eval_min_views"]
 
 
 def _params(params: dict | None) -> dict:
-    params = dict(params or {})
-    unknown = sorted(set(params) - set(DEFAULT_PARAMS))
-    if unknown:
-        raise ValueError(f"unknown fuse params {unknown}; known: {sorted(DEFAULT_PARAMS)}")
-    out = dict(DEFAULT_PARAMS)
-    out.update(params)
+    out = with_defaults(DEFAULT_PARAMS, params, "fuse")
     return out
 
 

@@ -65,7 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks._config import schema
+from tasks._config import schema, with_defaults
 from tasks.artifacts import Artifact, DatasetMeta
 from tasks.geometry import intrinsics, k_to_colmap, look_at
 
@@ -201,14 +201,7 @@ class RenderedView(Artifact):
 
 def resolve_params(params: dict | None) -> dict:
     """``DEFAULT_PARAMS`` updated with ``params``; unknown keys raise ValueError."""
-    params = dict(params or {})
-    unknown = sorted(set(params) - set(DEFAULT_PARAMS))
-    if unknown:
-        raise ValueError(
-            f"unknown indoor-scene parameter(s) {unknown}; known: {list(DEFAULT_PARAMS)}"
-        )
-    out = dict(DEFAULT_PARAMS)
-    out.update(params)
+    out = with_defaults(DEFAULT_PARAMS, params, "indoor-scene")
     for key in ("seed", "n_views", "width", "height", "texture_size", "supersample"):
         if not isinstance(out[key], (int, np.integer)) or isinstance(out[key], bool):
             raise ValueError(f"{key}={out[key]!r} but expected an int")

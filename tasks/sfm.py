@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from tasks._config import schema
+from tasks._config import schema, with_defaults
 from tasks.artifacts import (
     Artifact,
     DatasetMeta,
@@ -189,12 +189,7 @@ class Matches(Artifact):
 
 def _params(params: dict | None) -> dict:
     """DEFAULT_PARAMS overridden by ``params``; unknown keys are an error."""
-    params = dict(params or {})
-    unknown = sorted(set(params) - set(DEFAULT_PARAMS))
-    if unknown:
-        raise ValueError(f"unknown sfm params {unknown}; known: {sorted(DEFAULT_PARAMS)}")
-    out = dict(DEFAULT_PARAMS)
-    out.update(params)
+    out = with_defaults(DEFAULT_PARAMS, params, "sfm")
     return out
 
 

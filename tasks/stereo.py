@@ -52,7 +52,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tasks._config import schema
+from tasks._config import schema, with_defaults
 from tasks.artifacts import Artifact, InputError, Metrics
 
 log = logging.getLogger(__name__)
@@ -122,13 +122,8 @@ class StereoDepth(Artifact):
 
 def resolve_params(params: dict | None) -> dict:
     """``DEFAULT_PARAMS`` updated with ``params``; unknown keys raise ValueError."""
-    params = dict(params or {})
-    unknown = sorted(set(params) - set(DEFAULT_PARAMS) - {"impl"})
-    if unknown:
-        raise ValueError(f"unknown stereo params {unknown}; known: {sorted(DEFAULT_PARAMS)}")
-    out = dict(DEFAULT_PARAMS)
-    out.update(params)
-    out.pop("impl", None)
+    params = {k: v for k, v in (params or {}).items() if k != "impl"}
+    out = with_defaults(DEFAULT_PARAMS, params, "stereo")
     if out["mode"] not in MODES:
         raise ValueError(f"stereo mode {out['mode']!r} is not one of {sorted(MODES)}")
     return out
