@@ -47,9 +47,9 @@ def test_temple_known_poses_uses_all_views_and_points_lie_in_the_box(tmp_path):
     run_dir = tmp_path / "run"
     cli(
         "+experiment=temple_known_poses",
-        "views=null",
-        "densify=null",
-        "fuse=null",
+        "~views",  # SfM only: the dense stages have their own tests
+        "~densify",
+        "~fuse",
         f"hydra.run.dir={run_dir}",
         f"cache.root={tmp_path / 'cache'}",
     )
