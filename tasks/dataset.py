@@ -78,7 +78,9 @@ def _is_side_file(p: Path) -> bool:
     return n == "k.txt" or n.endswith("_par.txt") or n.endswith("_ang.txt") or n == "readme.txt"
 
 
-def _find(folder: Path, value, patterns: list[str]) -> Path | None:
+def find_file(folder: Path, value, patterns: list[str]) -> Path | None:
+    """A side file: ``value`` itself (relative to ``folder`` if it exists there), the first
+    match of ``patterns`` in ``folder`` when ``value`` is "auto", or None when it is None."""
     if value is None:
         return None
     if value != "auto":
@@ -156,8 +158,8 @@ def plan_folder(cfg: dict, g) -> dict:
         raise InputError(f"dataset.camera_mode={cfg['camera_mode']!r}: use single or per_image")
     groups = ["default"] * len(names) if cfg["camera_mode"] == "single" else list(names)
     files = {}
-    calibration = _find(folder, cfg.get("calibration"), ["K.txt", "k.txt"])
-    poses = _find(folder, cfg.get("poses"), ["*_par.txt", "sparse/0", "sparse"])
+    calibration = find_file(folder, cfg.get("calibration"), ["K.txt", "k.txt"])
+    poses = find_file(folder, cfg.get("poses"), ["*_par.txt", "sparse/0", "sparse"])
     if calibration:
         files["calibration"] = calibration
     if poses and poses.is_file():

@@ -40,6 +40,7 @@ import numpy as np
 
 from tasks._config import schema
 from tasks.artifacts import Artifact, DatasetMeta, InputError
+from tasks.dataset import find_file
 from tasks.geometry import intrinsics, invert_pose
 
 log = logging.getLogger(__name__)
@@ -300,23 +301,6 @@ def _meta_task(params: dict, **files) -> DatasetMeta:
 # ------------------------------------------------------------------------------ planner
 
 
-def _find_file(folder: Path, value, patterns: list[str]) -> Path | None:
-    if value is None:
-        return None
-    if value != "auto":
-        p = Path(value).expanduser()
-        if not p.is_absolute() and (folder / p).exists():
-            p = folder / p
-        if not p.exists():
-            raise InputError(f"{p}: file given in the dataset config does not exist")
-        return p
-    for pattern in patterns:
-        hits = sorted(folder.glob(pattern))
-        if hits:
-            return hits[0]
-    return None
-
-
 def list_frames(cfg: dict) -> tuple[Path, list[Path], list[Path]]:
     """``(folder, colour files, depth files)`` after stride and limit; InputError if unpaired."""
     if not cfg.get("path"):
@@ -363,7 +347,7 @@ def plan_rgbd(cfg: dict, g) -> dict:
     names = [c.stem for c in colors]
     files = {}
     width = height = None
-    intr = _find_file(folder, cfg.get("intrinsics", "auto"), ["camera*.json", "intrinsic*.json"])
+    intr = find_file(folder, cfg.get("intrinsics", "auto"), ["camera*.json", "intrinsic*.json"])
     if intr is not None:
         K, width, height = read_intrinsics_json(intr)
         files["intrinsics"] = intr
@@ -385,7 +369,7 @@ def plan_rgbd(cfg: dict, g) -> dict:
     width, height = cw, ch
 
     poses = None
-    traj = _find_file(folder, cfg.get("trajectory", "auto"), ["trajectory*.log"])
+    traj = find_file(folder, cfg.get("trajectory", "auto"), ["trajectory*.log"])
     if traj is not None:
         # the pose of frame k of the full sequence is record k: apply stride / limit the same way
         every = sorted(

@@ -748,21 +748,14 @@ def _filter_task(params: dict, depth: DepthMap, neighbours: list) -> DepthMap:
 
 def plan_planesweep(cfg: dict, g) -> dict:
     """One depth-map task and one filter task per used reference view with sources."""
-    from tasks.views import roi_of, source_names
+    from tasks.views import roi_params, source_names
 
     sel_node = g.stage("views")["selection"]
     model = g.stage("sfm")["model"]
     images = {im.label[len("ingest.image[") : -1]: im for im in g.stage("ingest")["images"]}
     sel: ViewSelection = g.value(sel_node)
     p = _params({k: v for k, v in cfg.items() if k in DEFAULT_PARAMS})
-    roi = roi_of(sel)
-    roi_params = {}
-    if roi is not None:
-        roi_params = {
-            "roi_from_model": np.asarray(roi[0]).tolist(),
-            "roi_min": [float(x) for x in roi[1]],
-            "roi_max": [float(x) for x in roi[2]],
-        }
+    roi = roi_params(sel)
     depth_nodes: dict[str, object] = {}
     for i in np.flatnonzero(np.asarray(sel.used, bool)):
         name = sel.names[i]
@@ -780,7 +773,7 @@ def plan_planesweep(cfg: dict, g) -> dict:
                 "sources": srcs,
                 "depth_min": near,
                 "depth_max": far,
-                **roi_params,
+                **roi,
                 **{k: p[k] for k in SWEEP_KEYS},
             },
             inputs={"ref": images[name], "sources": [images[s] for s in srcs], "model": model},

@@ -1097,7 +1097,7 @@ def export_patches(cloud: PointCloud, run_dir: Path) -> dict:
 
 def plan_pmvs(cfg: dict, g) -> dict:
     """One ``densify.patches[<view>]`` task per used reference view, then ``densify.pmvs``."""
-    from tasks.views import roi_of, source_names
+    from tasks.views import roi_params, source_names
 
     p = _params({k: v for k, v in cfg.items() if k in DEFAULT_PARAMS})
     sfm = g.stage("sfm")
@@ -1116,14 +1116,7 @@ def plan_pmvs(cfg: dict, g) -> dict:
             describes="SfM model (views defaults: no views stage configured)",
         )
     sel: ViewSelection = g.value(sel_node)
-    roi = roi_of(sel)
-    roi_params = {}
-    if roi is not None:
-        roi_params = {
-            "roi_from_model": np.asarray(roi[0]).tolist(),
-            "roi_min": [float(x) for x in roi[1]],
-            "roi_max": [float(x) for x in roi[2]],
-        }
+    roi = roi_params(sel)
     features = {f.label[len("sfm.extract[") : -1]: f for f in sfm["features"]}
     nodes = {}
     k = int(p["num_sources"])
@@ -1140,7 +1133,7 @@ def plan_pmvs(cfg: dict, g) -> dict:
             _patches_task,
             name="densify.patches",
             version=VERSION["patches"],
-            params={"ref": name, "sources": srcs, **roi_params, **{q: p[q] for q in PATCH_KEYS}},
+            params={"ref": name, "sources": srcs, **roi, **{q: p[q] for q in PATCH_KEYS}},
             inputs={
                 "ref": images[name],
                 "sources": [images[s] for s in srcs],
@@ -1160,7 +1153,7 @@ def plan_pmvs(cfg: dict, g) -> dict:
         _pmvs_task,
         name="densify.pmvs",
         version=VERSION["pmvs"],
-        params={**roi_params, **{q: p[q] for q in GLOBAL_KEYS}},
+        params={**roi, **{q: p[q] for q in GLOBAL_KEYS}},
         inputs={"patches": list(nodes.values()), "model": model},
         label="densify.pmvs",
         exports=export_patches,

@@ -366,6 +366,18 @@ def roi_of(sel: ViewSelection):
     return A, np.asarray(sel.roi_min, np.float64), np.asarray(sel.roi_max, np.float64)
 
 
+def roi_params(sel: ViewSelection) -> dict:
+    """The selection's roi as plain task params (part of a dense task's key); {} when none."""
+    roi = roi_of(sel)
+    if roi is None:
+        return {}
+    return {
+        "roi_from_model": np.asarray(roi[0]).tolist(),
+        "roi_min": [float(x) for x in roi[1]],
+        "roi_max": [float(x) for x in roi[2]],
+    }
+
+
 # ------------------------------------------------------------------------------------------
 # Stage wiring
 # ------------------------------------------------------------------------------------------
