@@ -10,7 +10,11 @@ defaults:
   - densify: null        # planesweep (per-view depth maps) | pmvs (patches)
   - stereo: null         # sgbm: depth from the dataset's rectified stereo pairs
   - depth_camera: null   # default: filter and register depth-camera frames, metric scale
-  - fuse: null           # depth (fuse depth maps) | tsdf (RGB-D TSDF integration)
+  - fuse: null           # depth (fuse depth maps) | tsdf (RGB-D TSDF integration) | hybrid
+  - mesh: null           # poisson | delaunay | bpa: surface from the fused cloud
+  - measure: null        # default: objects, dimensions, area, volume (measurements.json)
+  - texture: null        # mrf (texture atlas by MRF view selection) | vertex (vertex colours)
+  - evaluate: null       # heldout: render the textured mesh at held-out views, PSNR/SSIM
   - cluster: threads     # threads | processes | distributed
   - _self_
 

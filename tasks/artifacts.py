@@ -168,3 +168,19 @@ class PointCloud(Artifact):
     vis_views: np.ndarray = _empty(0, dtype=np.int32)  # view indices (SfM model order)
     names: list = field(default_factory=list)  # view names the indices refer to
     units: str = "model"
+
+
+@dataclass
+class TriangleMesh(Artifact):
+    """A triangle mesh (``mesh``), in the SfM model frame (metres when ``units == "m"``).
+
+    Faces are counter-clockwise seen from outside (outward normals by the right-hand rule).
+    """
+
+    vertices: np.ndarray = _empty(0, 3)  # (V, 3) float64, model frame
+    faces: np.ndarray = _empty(0, 3, dtype=np.int32)  # (F, 3) vertex indices
+    vertex_normals: np.ndarray = _empty(0, 3, dtype=np.float32)  # (V, 3) unit, or (0, 3)
+    vertex_colors: np.ndarray = _empty(0, 3, dtype=np.uint8)  # (V, 3) sRGB, or (0, 3)
+    units: str = "model"  # "m" when the reconstruction is metric
+    method: str = ""  # e.g. "poisson", "delaunay", "bpa"
+    notes: list = field(default_factory=list)  # human-readable remarks (cleaning, trimming)
