@@ -2,8 +2,9 @@
 
 Composes the Hydra config, builds the graph, runs it (or prints the plan with
 ``dry_run=true``), then writes the run folder: ``run.json``, the exports of the stages that
-ran and ``metrics.json``.  Errors become one paragraph naming the task and its input; the
-traceback goes to ``error.log`` in the run folder.
+ran, ``metrics.json`` and ``report.html`` (:mod:`pipeline.report`).  Errors become one
+paragraph naming the task and its input; the traceback goes to ``error.log`` in the run folder
+(and the paragraph into the report).
 """
 
 from __future__ import annotations
@@ -35,12 +36,17 @@ def write_json(path: Path, data) -> None:
     tmp.replace(path)
 
 
-def collect_exports(g: GraphBuilder, store: Store, run_dir: Path) -> tuple[dict, dict]:
-    """Write every export and merge every Metrics artifact; returns (exports, metrics)."""
+def collect_exports(g: GraphBuilder, store: Store, run_dir: Path) -> tuple[dict, dict, dict]:
+    """Write every export and merge every Metrics artifact.
+
+    Returns (exports {name: relative path}, metrics, export_stages {name: stage that exported
+    it}); the report groups the exports by stage.
+    """
     from tasks.artifacts import Metrics
 
     exports: dict[str, str] = {}
     metrics: dict[str, float] = {}
+    stages: dict[str, str] = {}
     for key, node in g.nodes.items():
         if node.exports is None:
             continue
@@ -52,7 +58,25 @@ def collect_exports(g: GraphBuilder, store: Store, run_dir: Path) -> tuple[dict,
             if name in exports and exports[name] != rel:
                 raise RunError(f"two tasks export {name!r}: {exports[name]} and {rel}")
             exports[name] = str(rel)
-    return exports, metrics
+            stages[name] = node.stage
+    return exports, metrics, stages
+
+
+def write_run_report(run_dir: Path, manifest: dict) -> bool:
+    """Write ``report.html`` (and a sweep's report); a failure is a warning, never an error."""
+    try:
+        from pipeline.report import write_report
+
+        write_report(run_dir, manifest)
+        return True
+    except Exception as exc:  # the run's results stand without their report
+        log.warning(
+            "could not write %s (%s: %s); the run's results are not affected",
+            run_dir / "report.html",
+            type(exc).__name__,
+            exc,
+        )
+        return False
 
 
 def _link_latest(run_dir: Path) -> None:
@@ -95,6 +119,7 @@ def run(config: dict, run_dir: Path) -> dict:
         raise RunError(f"Cannot build the task graph: {exc}") from exc
     except TaskFailed as exc:
         (run_dir / "error.log").write_text(exc.tb)
+        write_run_report(run_dir, {"tasks": [], "config": config, "error": exc.paragraph()})
         raise RunError(exc.paragraph()) from exc
     plan_seconds = time.perf_counter() - t0
     log.info("planned %d tasks in %.2f s (cache: %s)", len(g.nodes), plan_seconds, store.url)
@@ -136,15 +161,23 @@ def run(config: dict, run_dir: Path) -> dict:
     if failure is not None:
         (run_dir / "error.log").write_text(failure.tb)
         manifest["error"] = failure.paragraph()
+        manifest["seconds"] = round(time.perf_counter() - t0, 3)
+        if write_run_report(run_dir, manifest):
+            manifest["exports"]["report"] = "report.html"
         write_json(run_dir / "run.json", manifest)
         raise RunError(failure.paragraph())
 
-    exports, metrics = collect_exports(g, store, run_dir)
+    exports, metrics, export_stages = collect_exports(g, store, run_dir)
     if metrics:
         write_json(run_dir / "metrics.json", dict(sorted(metrics.items())))
         exports["metrics"] = "metrics.json"
+        export_stages["metrics"] = ""
     manifest["exports"] = exports
+    manifest["export_stages"] = export_stages
     manifest["seconds"] = round(time.perf_counter() - t0, 3)
+    if write_run_report(run_dir, manifest):
+        exports["report"] = "report.html"
+        export_stages["report"] = ""
     write_json(run_dir / "run.json", manifest)
     _link_latest(run_dir)
     n_computed = sum(t["status"] == "computed" for t in manifest["tasks"])

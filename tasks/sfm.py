@@ -8,7 +8,8 @@ Writes
     * :class:`Features` (one per view), :class:`Matches` (all views), and a
       :class:`~tasks.artifacts.SparseModel` (poses, intrinsics, points, observations);
     * :class:`~tasks.artifacts.Metrics` (``sfm.*``) against known poses;
-    * files: COLMAP text models, binary PLY point clouds.
+    * files: COLMAP text models, binary PLY point clouds, ``sparse_points.png`` (a matplotlib
+      picture of the points and camera centres along three axes, for the run report).
 
 What is pycolmap and what is ours
     * pycolmap (COLMAP 4.2): SIFT extraction (``FeatureExtractor`` on a ``Bitmap``: bit-identical
@@ -1151,6 +1152,116 @@ def write_points_ply(xyz: np.ndarray, rgb: np.ndarray | None, path: Path) -> Non
         f.write(data.tobytes())
 
 
+def _picture_axes(points: np.ndarray, metric: bool) -> tuple[np.ndarray, list[str]]:
+    """(3, 3) rows = the axes the sparse picture projects on, and their labels.
+
+    A metric model (known poses) keeps its world axes; an SfM frame is arbitrary, so it is
+    shown along the principal axes of the points (largest spread first: for a room or a
+    table top the third axis is close to the vertical, so panel 1 looks from above), the
+    first two turned within their plane to the tightest bounding box.
+    """
+    if metric or len(points) < 3:
+        return np.eye(3), ["x", "y", "z"]
+    centred = points - np.median(points, axis=0)
+    _, vecs = np.linalg.eigh(np.cov(centred.T))
+    axes = vecs[:, ::-1].T.copy()  # decreasing variance
+    # In the plane of the first two axes, turn to the angle whose bounding box (2nd-98th
+    # percentiles) is smallest: walls and box sides come out parallel to the picture's axes
+    # (the principal axes of a square room are arbitrary within its floor).
+    uv = centred @ axes[:2].T
+    best, best_area = 0.0, np.inf
+    for ang in np.deg2rad(np.arange(-44.0, 46.0, 1.0)):  # the smallest turn: axis 1 stays
+        c, s_ = np.cos(ang), np.sin(ang)
+        rot = uv @ np.array([[c, -s_], [s_, c]])
+        lo, hi = np.percentile(rot, [2, 98], axis=0)
+        area = float(np.prod(hi - lo))
+        if area < best_area - 1e-12 or (area < best_area + 1e-12 and abs(ang) < abs(best)):
+            best, best_area = ang, area
+    c, s_ = np.cos(best), np.sin(best)
+    axes[:2] = np.array([[c, s_], [-s_, c]]) @ axes[:2]
+    for a in axes:  # a deterministic sign: largest component positive
+        if a[np.argmax(np.abs(a))] < 0:
+            a *= -1.0
+    if np.linalg.det(axes) < 0:  # keep a right-handed frame
+        axes[2] *= -1.0
+    return axes, ["axis 1", "axis 2", "axis 3 (least spread)"]
+
+
+def write_points_picture(model: SparseModel, path: Path, max_points: int = 30000) -> None:
+    """A PNG of the sparse points (their colours) and the camera centres, along three axes.
+
+    Three panels project the points on axis pairs (1, 2), (1, 3) and (2, 3) (see
+    :func:`_picture_axes`); registered camera centres are red dots with an arrow along the
+    viewing direction (+z of the camera).  Limits are the 1st-99th percentiles of
+    the points (outliers do not shrink the picture) and the cameras, equal aspect.  At most
+    ``max_points`` points are drawn (an even subsample).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    xyz = np.asarray(model.points_xyz, np.float64).reshape(-1, 3)
+    rgb = np.asarray(model.points_rgb).reshape(-1, 3)
+    keep = np.isfinite(xyz).all(axis=1)
+    xyz, rgb = xyz[keep], (rgb[keep] if len(rgb) == len(keep) else None)
+    if len(xyz) > max_points:
+        sel = np.linspace(0, len(xyz) - 1, max_points).astype(np.int64)
+        xyz, rgb = xyz[sel], (rgb[sel] if rgb is not None else None)
+    reg = np.asarray(model.registered, bool)
+    poses = np.asarray(model.cam_from_world, np.float64).reshape(-1, 3, 4)[reg]
+    poses = poses[np.isfinite(poses).all(axis=(1, 2))]
+    centres = camera_center(poses) if len(poses) else np.zeros((0, 3))
+    looks = poses[:, 2, :3]  # camera +z (viewing direction) in the world frame
+    axes, labels = _picture_axes(xyz if len(xyz) >= 3 else centres, bool(model.metric))
+    p2, c2, l2 = xyz @ axes.T, centres @ axes.T, looks @ axes.T
+    both = np.vstack([p2, c2]) if len(p2) or len(c2) else np.zeros((1, 3))
+    if len(p2) >= 10:
+        lo = np.minimum(np.percentile(p2, 1, axis=0), c2.min(axis=0) if len(c2) else np.inf)
+        hi = np.maximum(np.percentile(p2, 99, axis=0), c2.max(axis=0) if len(c2) else -np.inf)
+    else:
+        lo, hi = both.min(axis=0), both.max(axis=0)
+    span = float(np.max(hi - lo)) if np.isfinite(hi - lo).all() else 0.0
+    span = span if span > 0 else 1.0
+    lo, hi = lo - 0.05 * span, hi + 0.05 * span
+    units = "m" if model.metric else "model units"
+
+    fig = Figure(figsize=(13.5, 4.8), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    colours = rgb / 255.0 if rgb is not None and len(rgb) else "0.3"
+    for k, (i, j) in enumerate([(0, 1), (0, 2), (1, 2)]):
+        ax = fig.add_subplot(1, 3, k + 1)
+        if len(p2):
+            ax.scatter(p2[:, i], p2[:, j], s=0.6, c=colours, linewidths=0, rasterized=True)
+        if len(c2):
+            ax.quiver(
+                c2[:, i],
+                c2[:, j],
+                l2[:, i] * 0.06 * span,
+                l2[:, j] * 0.06 * span,
+                angles="xy",
+                scale_units="xy",
+                scale=1,
+                color="tab:red",
+                width=0.004,
+            )
+            ax.plot(c2[:, i], c2[:, j], "o", color="tab:red", ms=3.5, label="camera centres")
+        ax.set_xlim(lo[i], hi[i])
+        ax.set_ylim(lo[j], hi[j])
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel(f"{labels[i]} ({units})")
+        ax.set_ylabel(f"{labels[j]} ({units})")
+        ax.grid(True, lw=0.3, alpha=0.5)
+    fig.suptitle(
+        f"Sparse points: {len(model.points_xyz)} points, {int(reg.sum())} of {len(reg)} "
+        f"cameras registered (red: centre and viewing direction)"
+        + ("" if labels[0] == "x" else "; axes: principal axes of the points")
+        + ("" if len(xyz) == len(model.points_xyz) else f"; {len(xyz)} points drawn"),
+        fontsize=11,
+    )
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+
+
 # ------------------------------------------------------------------------------------------
 # Readers
 # ------------------------------------------------------------------------------------------
@@ -1401,9 +1512,11 @@ def _metrics_task(params: dict, model: SparseModel, meta: DatasetMeta) -> Metric
 def export_model(model: SparseModel, run_dir: Path) -> dict:
     write_colmap_text(model, Path(run_dir) / "sparse")
     write_points_ply(model.points_xyz, model.points_rgb, Path(run_dir) / "sparse.ply")
+    # Beside the COLMAP model, not inside it: sparse/ stays a plain COLMAP text model.
+    write_points_picture(model, Path(run_dir) / "sparse_points.png")
     for note in model.notes:
         log.warning("sfm: %s", note)
-    return {"sparse": "sparse", "sparse_ply": "sparse.ply"}
+    return {"sparse": "sparse", "sparse_ply": "sparse.ply", "sparse_points": "sparse_points.png"}
 
 
 def export_metrics(metrics: Metrics, run_dir: Path) -> dict:

@@ -1,0 +1,914 @@
+"""The run report: ``report.html`` in the run folder, and in the sweep folder of a multirun.
+
+Reads only what a run leaves: its manifest (``run.json``: tasks, exports, the stage that
+exported each, config, the failure paragraph of a failed run), ``metrics.json``, the exported
+files and, when a stage exported one, ``measurements.json``.  It knows no stage: every exported
+picture (``.png``, ``.jpg``, ``.gif``, ``.svg``, ``.webp``; also those inside an exported
+folder) is shown under the stage that exported it, every other export is listed as a link.
+
+Sections: summary (status, times, tasks computed / cached), the failure paragraph of a failed
+run, the sweep (when the run is a job of a Hydra multirun), the metrics (grouped by the prefix
+of their dotted names), the pictures by stage, the measurements, the other exported files,
+the tasks (per stage, then each task with status, seconds and key) and the configuration
+(YAML).
+
+Pictures are referenced by relative URLs, not embedded as ``data:`` URIs: they are files of
+the run folder already, so the page stays a few tens of kB instead of duplicating every
+picture (a run exports megabytes of them), and a picture a stage rewrites is what the page
+shows.  The page needs its folder beside it, which is how a run folder is kept and copied.
+No external CSS, JavaScript or fonts: the page reads the same offline.
+
+Sweeps: a run folder whose parent holds ``multirun.yaml`` is a job of a Hydra multirun
+(``outputs/sweeps/<time>/<job num>/``).  The swept parameters are the sweep overrides of
+``multirun.yaml`` (``hydra.overrides.task``, parsed by Hydra's own override parser); each job's
+values come from its ``.hydra/overrides.yaml``.  Every numeric metric that differs between the
+jobs finished so far is plotted against the first swept parameter (one line per combination
+of the others), with matplotlib, into ``report_files/`` of the run folder (for its own report)
+and of the sweep folder, whose ``report.html`` lists the jobs, the plots and every metric.
+"""
+
+from __future__ import annotations
+
+import html
+import io
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import quote
+
+import numpy as np
+from PIL import Image
+
+log = logging.getLogger(__name__)
+
+REPORT = "report.html"
+FILES_DIR = "report_files"  # the report's own pictures (sweep plots)
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".gif", ".svg", ".webp"}
+MAX_FOLDER_PICTURES = 48  # pictures shown from one exported folder
+PLOTS_PER_FIGURE = 16  # metric panels per sweep figure
+
+
+# ------------------------------------------------------------------------------------------
+# Reading a run folder
+# ------------------------------------------------------------------------------------------
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as exc:
+        log.warning("report: cannot read %s (%s)", path, exc)
+        return None
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float)  # bool included: a flag metric is 0 / 1
+
+
+def _fmt(v) -> str:
+    """A number for a table: integers as they are, floats to 4 significant digits."""
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return f"{v:.0f}" if 1e4 <= abs(v) < 1e6 else f"{v:.4g}"
+    if v is None:
+        return ""
+    if isinstance(v, list | tuple):
+        return ", ".join(_fmt(x) for x in v)
+    if isinstance(v, dict):
+        return json.dumps(v, default=str)
+    return str(v)
+
+
+def _esc(v) -> str:
+    return html.escape(str(v), quote=True)
+
+
+def _url(rel: str | Path) -> str:
+    """A relative URL (percent-encoded, '/'-separated) for an attribute value."""
+    return _esc(quote(Path(rel).as_posix(), safe="/"))
+
+
+def _inside(root: Path, rel: str) -> Path | None:
+    """``root / rel`` when it exists and stays inside ``root``; else None."""
+    try:
+        path = (root / rel).resolve()
+        path.relative_to(root.resolve())
+    except (ValueError, OSError):
+        return None
+    return path if path.exists() else None
+
+
+def _image_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) in pixels of a raster picture, or None (SVG, unreadable)."""
+    if path.suffix.lower() == ".svg":
+        return None
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except Exception:  # a broken picture is shown as such; the report must not fail on it
+        return None
+
+
+@dataclass
+class Picture:
+    name: str  # export name, or the file name inside an exported folder
+    rel: str  # path relative to the page's folder of what the page shows
+    size: tuple[int, int] | None = None
+    link: str | None = None  # the exported file, when the page shows a preview of it
+    note: str = ""
+
+
+def _picture(run_dir: Path, name: str, path: Path, rel: str) -> Picture:
+    """A picture of an exported image file; a data image gets a colour preview.
+
+    A one-channel 16-bit or float image (depth in mm, disparities) is data: a browser shows
+    it nearly black.  The page shows a colour preview instead (``report_files/data/``, turbo
+    colour map over the 1st-99th percentile of the non-zero values, zero in black) and links
+    the original file.
+    """
+    size = _image_size(path)
+    try:
+        with Image.open(path) as im:
+            mode = im.mode
+            if mode not in ("I;16", "I;16B", "I;16L", "I", "F"):
+                return Picture(name, rel, size)
+            values = np.asarray(im, dtype=np.float64)
+    except Exception:  # unreadable here: let the browser try the file itself
+        return Picture(name, rel, size)
+    from matplotlib import colormaps
+
+    valid = np.isfinite(values) & (values != 0)
+    lo, hi = np.percentile(values[valid], [1, 99]) if valid.any() else (0.0, 1.0)
+    t = np.clip((values - lo) / ((hi - lo) or 1.0), 0.0, 1.0)
+    rgb = (colormaps["turbo"](t)[..., :3] * 255).astype(np.uint8)
+    rgb[~valid] = 0
+    flat = Path(rel).with_suffix("").as_posix().replace("/", "__")
+    preview = Path(FILES_DIR) / "data" / f"{flat}.png"
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="PNG")
+    _write_bytes(run_dir / preview, buf.getvalue())
+    note = (
+        f"{mode} values {_fmt(float(lo))} (blue) to {_fmt(float(hi))} (red), 0 black"
+        if valid.any()
+        else f"{mode}, every value is 0"
+    )
+    return Picture(name, preview.as_posix(), size, link=rel, note=note)
+
+
+@dataclass
+class ExportedFile:
+    name: str
+    rel: str
+    bytes: int | None  # None: a folder
+    missing: bool = False
+
+
+@dataclass
+class RunContent:
+    """What a report shows of one run folder."""
+
+    run_dir: Path
+    manifest: dict
+    metrics: dict
+    pictures: dict = field(default_factory=dict)  # stage -> [Picture]
+    files: list = field(default_factory=list)  # [ExportedFile]
+    measurements: object = None  # parsed measurements.json, when exported
+
+
+def _stage_of(manifest: dict, name: str) -> str:
+    stages = manifest.get("export_stages") or {}
+    if name in ("metrics", "report"):
+        return "run"
+    # A run.json written before exports recorded their stage: one group.
+    return stages.get(name) or "exports"
+
+
+def read_run(run_dir: Path, manifest: dict | None = None) -> RunContent:
+    """The manifest (given, or ``run.json``), metrics and exports of a run folder."""
+    run_dir = Path(run_dir).resolve()  # outputs/latest: name the run folder itself
+    if manifest is None:
+        manifest = _read_json(run_dir / "run.json")
+        if manifest is None:
+            raise FileNotFoundError(f"{run_dir / 'run.json'}: no run manifest to report on")
+    metrics = _read_json(run_dir / "metrics.json") or {}
+    content = RunContent(run_dir=run_dir, manifest=manifest, metrics=metrics)
+    seen: set[Path] = set()
+    for name, rel in (manifest.get("exports") or {}).items():
+        if name == "report":
+            continue
+        rel = str(rel)
+        path = _inside(run_dir, rel)
+        stage = _stage_of(manifest, name)
+        if path is None:
+            content.files.append(ExportedFile(name, rel, None, missing=True))
+            continue
+        if path.is_dir():
+            content.files.append(ExportedFile(name, rel, None))
+            images = sorted(
+                p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
+            )
+            for p in images[:MAX_FOLDER_PICTURES]:
+                if p not in seen:
+                    seen.add(p)
+                    sub = p.relative_to(run_dir.resolve()).as_posix()
+                    pic = _picture(run_dir, p.relative_to(path).as_posix(), p, sub)
+                    content.pictures.setdefault(stage, []).append(pic)
+            continue
+        if path.suffix.lower() in IMAGE_SUFFIXES:
+            if path not in seen:
+                seen.add(path)
+                pic = _picture(run_dir, name, path, rel)
+                content.pictures.setdefault(stage, []).append(pic)
+            continue
+        content.files.append(ExportedFile(name, rel, path.stat().st_size))
+        if path.name == "measurements.json":
+            content.measurements = _read_json(path)
+    return content
+
+
+# ------------------------------------------------------------------------------------------
+# HTML pieces
+# ------------------------------------------------------------------------------------------
+
+_CSS = """
+:root { --fg: #1d2327; --muted: #5f6b73; --line: #d9dee2; --bg2: #f4f6f8; --accent: #1f5f99; }
+* { box-sizing: border-box; }
+body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", Roboto, Helvetica, Arial,
+       sans-serif; color: var(--fg); margin: 0 auto; max-width: 1400px; padding: 0 24px 48px; }
+h1 { font-size: 22px; margin: 22px 0 4px; }
+h2 { font-size: 18px; margin: 30px 0 8px; padding-bottom: 4px; border-bottom: 1px solid
+     var(--line); }
+h3 { font-size: 15px; margin: 18px 0 6px; }
+a { color: var(--accent); }
+.muted { color: var(--muted); }
+nav { margin: 8px 0 4px; }
+nav a { margin-right: 14px; }
+table { border-collapse: collapse; margin: 4px 0 10px; }
+th, td { border-bottom: 1px solid var(--line); padding: 3px 10px 3px 0; text-align: left;
+         vertical-align: top; }
+th { font-weight: 600; background: var(--bg2); padding-left: 6px; }
+td:first-child { padding-left: 6px; }
+td.num, th.num { text-align: right; font-variant-numeric: tabular-nums; }
+tr.total td { font-weight: 600; border-top: 2px solid var(--line); }
+tr.vary td { font-weight: 600; }
+code, pre, td.key { font: 12px/1.4 ui-monospace, SFMono-Regular, Menlo, Consolas, monospace; }
+pre { background: var(--bg2); padding: 10px 12px; overflow-x: auto; border-radius: 4px; }
+.scroll { overflow-x: auto; }
+.groups { display: flex; flex-wrap: wrap; gap: 4px 36px; align-items: flex-start; }
+.cards { display: grid; grid-template-columns: repeat(auto-fill, minmax(300px, 1fr));
+         gap: 14px; }
+figure { margin: 0; background: var(--bg2); border-radius: 4px; padding: 6px; }
+figure.wide { grid-column: 1 / -1; }
+figure.big { grid-column: span 2; }
+figure img { display: block; max-width: 100%; height: auto; margin: 0 auto;
+             image-rendering: auto; }
+figcaption { font-size: 12px; color: var(--muted); margin-top: 4px; word-break: break-all; }
+.badge { display: inline-block; padding: 0 7px; border-radius: 9px; font-size: 12px; }
+.computed { background: #dbeedd; color: #1f5d27; }
+.cached { background: #e3ebf5; color: #1f4f80; }
+.failed { background: #f6d6d6; color: #8a1c1c; }
+.notrun, .running { background: #eeeeee; color: #555; }
+.finished { background: #dbeedd; color: #1f5d27; }
+.error { border-left: 4px solid #b3261e; background: #fbeaea; padding: 8px 14px;
+         white-space: pre-wrap; }
+details summary { cursor: pointer; color: var(--accent); margin: 6px 0; }
+"""
+
+
+def _page(title: str, body: list[str]) -> str:
+    return (
+        "<!DOCTYPE html>\n<html lang='en'>\n<head>\n<meta charset='utf-8'>\n"
+        "<meta name='viewport' content='width=device-width, initial-scale=1'>\n"
+        f"<title>{_esc(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n"
+        + "\n".join(body)
+        + "\n</body>\n</html>\n"
+    )
+
+
+def _table(header: list[str], rows: list[list], num: set[int] = frozenset(), cls=None) -> str:
+    """An HTML table; cells are escaped unless given as ``("html", markup)``."""
+
+    def cell(tag, i, v, row_cls=None):
+        c = ' class="num"' if i in num else ""
+        if isinstance(v, tuple) and len(v) == 2 and v[0] == "html":
+            return f"<{tag}{c}>{v[1]}</{tag}>"
+        return f"<{tag}{c}>{_esc(_fmt(v))}</{tag}>"
+
+    out = ["<div class='scroll'><table>", "<tr>"]
+    out += [cell("th", i, h) for i, h in enumerate(header)]
+    out.append("</tr>")
+    for k, r in enumerate(rows):
+        rc = cls[k] if cls else None
+        out.append(f"<tr class='{rc}'>" if rc else "<tr>")
+        out += [cell("td", i, v) for i, v in enumerate(r)]
+        out.append("</tr>")
+    out.append("</table></div>")
+    return "".join(out)
+
+
+def _badge(status: str) -> tuple[str, str]:
+    cls = status.replace(" ", "")
+    return ("html", f"<span class='badge {_esc(cls)}'>{_esc(status)}</span>")
+
+
+def _figure(pic: Picture, caption: str | None = None) -> str:
+    cls = ""
+    if pic.size is not None and pic.size[0] > 1.9 * pic.size[1]:
+        cls = " class='wide'"  # a strip (side by side comparisons, panels): the whole row
+    elif pic.size is not None and pic.size[0] >= 900:
+        cls = " class='big'"  # a large figure with text: two cards wide
+    dims = f" width='{pic.size[0]}' height='{pic.size[1]}'" if pic.size else ""
+    target = pic.link or pic.rel
+    cap = caption if caption is not None else f"{pic.name} — {target}"
+    if pic.note:
+        cap += f" (preview: {pic.note})"
+    return (
+        f"<figure{cls}><a href='{_url(target)}'>"
+        f"<img src='{_url(pic.rel)}' alt='{_esc(pic.name)}'{dims}></a>"
+        f"<figcaption>{_esc(cap)}</figcaption></figure>"
+    )
+
+
+def metric_groups(names) -> dict[str, list[str]]:
+    """Metric names grouped by their first dotted part; a long group (over 24 names) is
+    split further by the second part where that part has 5 names or more
+    (``dense.mvs_only.*`` beside ``dense.*``).  Values: the names, sorted."""
+    first: dict[str, list[str]] = {}
+    for name in sorted(names):
+        first.setdefault(name.partition(".")[0], []).append(name)
+    groups: dict[str, list[str]] = {}
+    for prefix, members in first.items():
+        if len(members) <= 24:
+            groups[prefix] = members
+            continue
+        second: dict[str, list[str]] = {}
+        for n in members:
+            parts = n.split(".")
+            second.setdefault(".".join(parts[:2]) if len(parts) >= 3 else prefix, []).append(n)
+        for sub, ms in second.items():
+            groups.setdefault(sub if len(ms) >= 5 else prefix, []).extend(ms)
+    return {g: sorted(ms) for g, ms in sorted(groups.items())}
+
+
+def _metrics_html(metrics: dict) -> str:
+    groups = {
+        g: [[n[len(g) + 1 :] or n, metrics[n]] for n in names]
+        for g, names in metric_groups(metrics).items()
+    }
+    parts = ["<div class='groups'>"]
+    for prefix, rows in groups.items():
+        parts.append(f"<div><h3>{_esc(prefix)}</h3>{_table(['metric', 'value'], rows, {1})}</div>")
+    parts.append("</div>")
+    return "".join(parts)
+
+
+def _flatten(d, prefix: str = "") -> dict:
+    out: dict = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _measurements_html(data) -> str:
+    """measurements.json as tables: top-level scalars, then each collection of entries."""
+    if isinstance(data, list):
+        data = {"entries": data}
+    if not isinstance(data, dict):
+        return f"<pre>{_esc(json.dumps(data, indent=2, default=str))}</pre>"
+    scalars = [[k, v] for k, v in data.items() if not isinstance(v, dict | list)]
+    parts = [_table(["field", "value"], scalars)] if scalars else []
+    for k, v in data.items():
+        entries = None
+        if isinstance(v, list) and v and all(isinstance(e, dict) for e in v):
+            entries = [(str(e.get("name", e.get("id", i))), _flatten(e)) for i, e in enumerate(v)]
+        elif isinstance(v, dict) and v and all(isinstance(e, dict) for e in v.values()):
+            entries = [(str(n), _flatten(e)) for n, e in v.items()]
+        if entries is None:
+            if isinstance(v, dict):  # one record: its fields
+                rows = [[f, x] for f, x in _flatten(v).items()]
+                parts.append(f"<h3>{_esc(k)}</h3>" + _table(["field", "value"], rows))
+            elif isinstance(v, list):
+                parts.append(f"<h3>{_esc(k)}</h3><p>{_esc(_fmt(v))}</p>")
+            continue
+        # One row per entry, a column per scalar field (nested fields dotted); vectors and
+        # other lists only in the JSON under the table.
+        cols: list[str] = []
+        for _, e in entries:
+            cols += [
+                c
+                for c, x in e.items()
+                if c not in cols and c not in ("name", "id") and not isinstance(x, list)
+            ]
+        cols = [c for c in cols if any(e.get(c) is not None for _, e in entries)]
+        rows = [[n, *[e.get(c, "") for c in cols]] for n, e in entries]
+        numeric = {i + 1 for i, c in enumerate(cols) if all(_is_number(r[i + 1]) for r in rows)}
+        parts.append(f"<h3>{_esc(k)}</h3>" + _table(["name", *cols], rows, numeric))
+        parts.append(
+            f"<details><summary>{_esc(k)}: every field (JSON)</summary>"
+            f"<pre>{_esc(json.dumps(v, indent=1, default=str))}</pre></details>"
+        )
+    return "".join(parts)
+
+
+def _tasks_html(tasks: list[dict]) -> str:
+    by_stage: dict[str, dict] = {}
+    for t in tasks:
+        s = by_stage.setdefault(t.get("stage") or "-", {"n": 0, "seconds": 0.0})
+        s["n"] += 1
+        st = t.get("status", "?")
+        s[st] = s.get(st, 0) + 1
+        s["seconds"] += float(t.get("seconds") or 0.0)
+    statuses = ["computed", "cached", "failed", "not run"]
+    rows = [
+        [stage, s["n"], *[s.get(st, 0) for st in statuses], s["seconds"]]
+        for stage, s in by_stage.items()
+    ]
+    tot = [
+        "all",
+        len(tasks),
+        *[sum(s.get(st, 0) for s in by_stage.values()) for st in statuses],
+        sum(s["seconds"] for s in by_stage.values()),
+    ]
+    summary = _table(
+        ["stage", "tasks", *statuses, "task seconds"],
+        [*rows, tot],
+        {1, 2, 3, 4, 5, 6},
+        cls=[None] * len(rows) + ["total"],
+    )
+    detail = _table(
+        ["#", "task", "stage", "status", "seconds", "key"],
+        [
+            [
+                i + 1,
+                t.get("name", ""),
+                t.get("stage", ""),
+                _badge(t.get("status", "?")),
+                float(t.get("seconds") or 0.0),
+                ("html", f"<code>{_esc(t.get('key', ''))}</code>"),
+            ]
+            for i, t in enumerate(tasks)
+        ],
+        {0, 4},
+    )
+    return (
+        summary + "<p class='muted'>Task seconds are compute times of the tasks that ran; "
+        "tasks run in parallel, so they may add up to more than the run's wall time.</p>"
+        f"<details><summary>All {len(tasks)} tasks with status, seconds and cache key"
+        f"</summary>{detail}</details>"
+    )
+
+
+def _config_html(config: dict) -> str:
+    try:
+        import yaml
+
+        text = yaml.safe_dump(config, sort_keys=False, default_flow_style=False, width=100)
+    except Exception:  # not plain data after all: JSON with str() fallbacks
+        text = json.dumps(config, indent=2, default=str)
+    return f"<pre>{_esc(text)}</pre>"
+
+
+def _file_size(n: int | None) -> str:
+    if n is None:
+        return "folder"
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000.0
+    return ""
+
+
+# ------------------------------------------------------------------------------------------
+# The run report
+# ------------------------------------------------------------------------------------------
+
+
+def render_run(content: RunContent, sweep_html: str = "") -> str:
+    """The HTML of a run's report (pictures referenced relative to the run folder)."""
+    man = content.manifest
+    tasks = man.get("tasks") or []
+    config = man.get("config") or {}
+    failed = "error" in man
+    n_computed = sum(t.get("status") == "computed" for t in tasks)
+    n_cached = sum(t.get("status") == "cached" for t in tasks)
+    in_sweep = bool(sweep_html)
+    name = content.run_dir.name
+    title = f"Run report: {content.run_dir.parent.name + '/' if in_sweep else ''}{name}"
+    status = "failed" if failed else "finished"
+    facts = [
+        ["status", _badge(status)],
+        ["run folder", str(content.run_dir)],
+        ["experiment", config.get("experiment", "")],
+        ["wall time", f"{man['seconds']:.1f} s" if "seconds" in man else "-"],
+        ["tasks", f"{len(tasks)} ({n_computed} computed, {n_cached} from the cache)"],
+        ["cache", (config.get("cache") or {}).get("root", "")],
+        ["report written", time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())],
+    ]
+    sections: list[tuple[str, str, str]] = []  # (anchor, heading, html)
+    if failed:
+        err = f"<div class='error'>{_esc(man['error'])}</div>"
+        if (content.run_dir / "error.log").exists():
+            err += "<p>The traceback is in <a href='error.log'>error.log</a>.</p>"
+        sections.append(("failure", "The run failed", err))
+    if sweep_html:
+        sections.append(("sweep", "Sweep", sweep_html))
+    if content.metrics:
+        sections.append(("metrics", "Metrics", _metrics_html(content.metrics)))
+    if content.pictures:
+        parts = []
+        for stage, pics in content.pictures.items():
+            parts.append(f"<h3>{_esc(stage)}</h3><div class='cards'>")
+            parts += [_figure(p) for p in pics]
+            parts.append("</div>")
+        sections.append(("pictures", "Pictures", "".join(parts)))
+    if content.measurements is not None:
+        sections.append(("measurements", "Measurements", _measurements_html(content.measurements)))
+    if content.files:
+        rows = []
+        for f in content.files:
+            link = ("html", f"<a href='{_url(f.rel)}'>{_esc(f.rel)}</a>")
+            size = "missing" if f.missing else _file_size(f.bytes)
+            rows.append([f.name, _stage_of(man, f.name), link if not f.missing else f.rel, size])
+        sections.append(
+            ("files", "Exported files", _table(["export", "stage", "path", "size"], rows))
+        )
+    if tasks:
+        sections.append(("tasks", "Tasks", _tasks_html(tasks)))
+    sections.append(("config", "Configuration", _config_html(config)))
+    nav = " ".join(f"<a href='#{a}'>{_esc(h)}</a>" for a, h, _ in sections)
+    body = [f"<h1>{_esc(title)}</h1>", _facts([f for f in facts if f[1] not in ("", None)])]
+    body.append(f"<nav>{nav}</nav>")
+    for anchor, heading, markup in sections:
+        body.append(f"<section id='{anchor}'><h2>{_esc(heading)}</h2>{markup}</section>")
+    return _page(title, body)
+
+
+def _facts(rows: list[list]) -> str:
+    out = ["<table>"]
+    for k, v in rows:
+        val = v[1] if isinstance(v, tuple) and v[0] == "html" else _esc(_fmt(v))
+        out.append(f"<tr><th>{_esc(k)}</th><td>{val}</td></tr>")
+    out.append("</table>")
+    return "".join(out)
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
+
+
+def sweep_dir_of(run_dir: Path) -> Path | None:
+    """The Hydra multirun folder that ``run_dir`` is a job of (``multirun.yaml`` beside it)."""
+    parent = Path(run_dir).resolve().parent
+    return parent if (parent / "multirun.yaml").is_file() else None
+
+
+def write_report(run_dir: Path, manifest: dict | None = None) -> Path:
+    """Write ``run_dir/report.html`` (and, for a sweep job, the sweep's report); its path.
+
+    ``manifest`` is the run's ``run.json`` content (read from the folder when None).
+    """
+    run_dir = Path(run_dir)
+    content = read_run(run_dir, manifest)
+    sweep_html, sweep, figures = "", None, []
+    sweep_dir = sweep_dir_of(run_dir)
+    if sweep_dir is not None:
+        sweep = read_sweep(sweep_dir, current=(run_dir, content.manifest))
+        figures = sweep_figures(sweep)
+        for fname, data in figures:
+            _write_bytes(run_dir / FILES_DIR / f"sweep_{fname}", data)
+        sweep_html = _sweep_section(sweep, figures, run_dir)
+    path = run_dir / REPORT
+    _write_text(path, render_run(content, sweep_html))
+    if sweep is not None:  # after the run's page, which the sweep's page links to
+        _write_sweep_page(sweep, figures)
+    return path
+
+
+# ------------------------------------------------------------------------------------------
+# Sweeps
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Job:
+    name: str  # the job folder's name (Hydra's job number)
+    run_dir: Path
+    status: str  # finished | failed | running
+    values: dict  # swept parameter -> value of this job
+    metrics: dict  # numeric metrics, plus run.seconds / run.computed_tasks
+    manifest: dict | None = None
+
+
+@dataclass
+class Sweep:
+    sweep_dir: Path
+    params: list  # swept parameters (override keys), in command-line order
+    planned: dict  # parameter -> list of the values asked for (strings), when known
+    jobs: list  # [Job], by job number
+    expected_jobs: int | None = None
+
+
+def _parse_overrides(lines: list[str]) -> list:
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    return OverridesParser.create().parse_overrides(list(lines))
+
+
+def _job_values(job_dir: Path) -> dict:
+    """{override key: value} of a job's ``.hydra/overrides.yaml`` (values as Hydra parses)."""
+    path = job_dir / ".hydra" / "overrides.yaml"
+    if not path.is_file():
+        return {}
+    import yaml
+
+    try:
+        lines = yaml.safe_load(path.read_text()) or []
+        out = {}
+        for o in _parse_overrides([str(x) for x in lines]):
+            if not o.is_delete():
+                v = o.value()
+                out[o.key_or_group] = v if isinstance(v, int | float | str | bool) else str(v)
+        return out
+    except Exception as exc:  # a hand-edited file: report what can be read
+        log.warning("report: cannot parse %s (%s)", path, exc)
+        return {}
+
+
+def _sweep_overrides(sweep_dir: Path) -> tuple[list, dict, int | None]:
+    """Swept keys, their planned values and the number of jobs, from ``multirun.yaml``."""
+    import yaml
+
+    try:
+        cfg = yaml.safe_load((sweep_dir / "multirun.yaml").read_text()) or {}
+        task = ((cfg.get("hydra") or {}).get("overrides") or {}).get("task") or []
+        overrides = _parse_overrides([str(x) for x in task])
+    except Exception as exc:
+        log.warning("report: cannot read the sweep of %s (%s)", sweep_dir, exc)
+        return [], {}, None
+    params, planned = [], {}
+    total: int | None = 1
+    for o in overrides:
+        if o.is_sweep_override():
+            params.append(o.key_or_group)
+            try:
+                planned[o.key_or_group] = list(o.sweep_string_iterator())
+                total = None if total is None else total * len(planned[o.key_or_group])
+            except Exception:  # e.g. an interval sweep of an optimising sweeper: no count
+                total = None
+    return params, planned, total
+
+
+def read_sweep(sweep_dir: Path, current: tuple[Path, dict] | None = None) -> Sweep:
+    """The sweep's parameters and its jobs so far (``current``: a run whose manifest is given)."""
+    sweep_dir = Path(sweep_dir).resolve()
+    params, planned, expected = _sweep_overrides(sweep_dir)
+    cur_dir = Path(current[0]).resolve() if current else None
+    jobs = []
+    for d in sweep_dir.iterdir():
+        if not d.is_dir() or not ((d / ".hydra").is_dir() or (d / "run.json").is_file()):
+            continue
+        man = current[1] if cur_dir is not None and d.resolve() == cur_dir else None
+        if man is None:
+            man = _read_json(d / "run.json")
+        if man is None:
+            status = "failed" if (d / "error.log").exists() else "running"
+        else:
+            status = "failed" if "error" in man else "finished"
+        metrics = {}
+        if status == "finished":
+            raw = _read_json(d / "metrics.json") or {}
+            metrics = {k: float(v) for k, v in raw.items() if _is_number(v)}
+            tasks = man.get("tasks") or []
+            if "seconds" in man:
+                metrics["run.seconds"] = float(man["seconds"])
+            metrics["run.computed_tasks"] = float(sum(t.get("status") == "computed" for t in tasks))
+        jobs.append(Job(d.name, d, status, _job_values(d), metrics, man))
+    jobs.sort(key=lambda j: (0, int(j.name), "") if j.name.isdigit() else (1, 0, j.name))
+    if not params:  # no readable multirun.yaml: what differs between the jobs
+        keys = sorted({k for j in jobs for k in j.values})
+        params = [k for k in keys if len({repr(j.values.get(k)) for j in jobs}) > 1]
+    return Sweep(sweep_dir, params, planned, jobs, expected)
+
+
+def _series_label(params: list, values: tuple) -> str:
+    return ", ".join(f"{k}={v}" for k, v in zip(params, values))
+
+
+def sweep_figures(sweep: Sweep) -> list[tuple[str, bytes]]:
+    """PNG plots of every numeric metric that varies over the finished jobs.
+
+    One figure per metric group (dotted prefix), up to :data:`PLOTS_PER_FIGURE` panels each;
+    x is the first swept parameter (numeric axis when every value is a number, else the values
+    in order of appearance), one line per combination of the other swept parameters.
+    Returns ``[(file name, png bytes)]``; empty when fewer than two jobs have finished.
+    """
+    done = [j for j in sweep.jobs if j.status == "finished"]
+    if len(done) < 2:
+        return []
+    names = sorted({k for j in done for k in j.metrics})
+    varying = []
+    for n in names:
+        vals = {j.metrics.get(n) for j in done}
+        finite = {v for v in vals if v is not None and math.isfinite(v)}
+        if len(finite) >= 1 and len(vals) > 1:
+            varying.append(n)
+    if not varying:
+        return []
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    xkey = sweep.params[0] if sweep.params else None
+    others = sweep.params[1:]
+
+    def xval(j):
+        return j.values.get(xkey, "?") if xkey else int(j.name) if j.name.isdigit() else j.name
+
+    xs = [xval(j) for j in done]
+    numeric_x = all(_is_number(x) for x in xs)
+    order = list(dict.fromkeys(str(x) for x in xs))  # categorical: order of appearance
+    series: dict[tuple, list] = {}
+    for j in done:
+        series.setdefault(tuple(j.values.get(k, "?") for k in others), []).append(j)
+
+    groups: dict[str, list] = {}
+    for n in varying:
+        groups.setdefault(n.partition(".")[0], []).append(n)
+    out = []
+    for prefix, metric_names in groups.items():
+        for c in range(0, len(metric_names), PLOTS_PER_FIGURE):
+            chunk = metric_names[c : c + PLOTS_PER_FIGURE]
+            ncols = min(4, len(chunk))
+            nrows = math.ceil(len(chunk) / ncols)
+            fig = Figure(figsize=(3.4 * ncols, 2.6 * nrows + 0.5), dpi=100, layout="constrained")
+            FigureCanvasAgg(fig)
+            handles = []
+            for k, n in enumerate(chunk):
+                ax = fig.add_subplot(nrows, ncols, k + 1)
+                for sv, js in series.items():
+                    pts = [(xval(j), j.metrics.get(n)) for j in js]
+                    pts = [(x, y) for x, y in pts if y is not None and math.isfinite(y)]
+                    if numeric_x:
+                        pts.sort(key=lambda p: p[0])
+                        px = [p[0] for p in pts]
+                    else:
+                        pts.sort(key=lambda p: order.index(str(p[0])))
+                        px = [order.index(str(p[0])) for p in pts]
+                    (h,) = ax.plot(px, [p[1] for p in pts], "o-", ms=4, lw=1.2)
+                    if k == 0:
+                        handles.append((h, _series_label(others, sv)))
+                if not numeric_x:
+                    ax.set_xticks(range(len(order)), order, rotation=30, ha="right", fontsize=8)
+                ax.set_title(n, fontsize=9)
+                ax.set_xlabel(xkey or "job", fontsize=8)
+                ax.tick_params(labelsize=8)
+                ax.grid(True, lw=0.3, alpha=0.6)
+            if others and len(series) > 1:
+                fig.legend(
+                    [h for h, _ in handles],
+                    [lbl for _, lbl in handles],
+                    loc="outside upper center",
+                    ncols=min(4, len(handles)),
+                    fontsize=8,
+                )
+            buf = io.BytesIO()
+            fig.savefig(buf, format="png")
+            part = f"_{c // PLOTS_PER_FIGURE + 1}" if len(metric_names) > PLOTS_PER_FIGURE else ""
+            out.append((f"{prefix}{part}.png", buf.getvalue()))
+    return out
+
+
+def _sweep_runs_table(sweep: Sweep, page_dir: Path) -> str:
+    rows = []
+    for j in sweep.jobs:
+        rel = os.path.relpath(j.run_dir / REPORT, page_dir)
+        has = (j.run_dir / REPORT).exists()
+        link = ("html", f"<a href='{_url(rel)}'>{_esc(j.name)}</a>") if has else j.name
+        man = j.manifest or {}
+        tasks = man.get("tasks") or []
+        rows.append(
+            [
+                link,
+                *[j.values.get(k, "") for k in sweep.params],
+                _badge(j.status),
+                man.get("seconds", ""),
+                sum(t.get("status") == "computed" for t in tasks) if tasks else "",
+                sum(t.get("status") == "cached" for t in tasks) if tasks else "",
+            ]
+        )
+    n = len(sweep.params)
+    return _table(
+        ["job", *sweep.params, "status", "seconds", "computed", "cached"],
+        rows,
+        {n + 2, n + 3, n + 4},
+    )
+
+
+def _sweep_intro(sweep: Sweep) -> str:
+    done = sum(j.status == "finished" for j in sweep.jobs)
+    total = sweep.expected_jobs or len(sweep.jobs)
+    params = (
+        "; ".join(
+            f"<code>{_esc(k)}</code> = {_esc(', '.join(sweep.planned.get(k, [])) or '?')}"
+            for k in sweep.params
+        )
+        or "none found"
+    )
+    return (
+        f"<p>Swept: {params}. {done} of {total} runs finished so far"
+        f"{' (the plots grow as runs finish)' if done < total else ''}.</p>"
+    )
+
+
+def _figures_html(sweep: Sweep, figures: list, rel_dir: str, prefix: str = "") -> str:
+    if not figures:
+        return (
+            "<p class='muted'>No plots yet: they need two finished runs whose metrics differ.</p>"
+        )
+    parts = ["<div class='cards'>"]
+    for fname, data in figures:
+        with Image.open(io.BytesIO(data)) as im:  # our own PNG
+            size = im.size
+        pic = Picture(fname.removesuffix(".png"), f"{rel_dir}/{prefix}{fname}", size)
+        cap = f"{pic.name} metrics against {sweep.params[0] if sweep.params else 'job'}"
+        parts.append(_figure(pic, cap))
+    parts.append("</div>")
+    return "".join(parts)
+
+
+def _sweep_section(sweep: Sweep, figures: list, run_dir: Path) -> str:
+    rel = os.path.relpath(sweep.sweep_dir / REPORT, run_dir)
+    return (
+        f"<p>This run is job <b>{_esc(run_dir.name)}</b> of the sweep in "
+        f"<code>{_esc(sweep.sweep_dir)}</code> (<a href='{_url(rel)}'>sweep report</a>).</p>"
+        + _sweep_intro(sweep)
+        + _sweep_runs_table(sweep, run_dir)
+        + _figures_html(sweep, figures, FILES_DIR, "sweep_")
+    )
+
+
+def _write_sweep_page(sweep: Sweep, figures: list) -> Path:
+    for fname, data in figures:
+        _write_bytes(sweep.sweep_dir / FILES_DIR / fname, data)
+    done = [j for j in sweep.jobs if j.status == "finished"]
+    names = sorted({k for j in done for k in j.metrics})
+    rows = [[n, *[j.metrics.get(n, "") for j in done]] for n in names]
+    varies = ["vary" if len({repr(v) for v in r[1:]}) > 1 else None for r in rows]
+    metrics_table = (
+        _table(
+            ["metric", *[f"job {j.name}" for j in done]], rows, set(range(1, len(done) + 1)), varies
+        )
+        + "<p class='muted'>Bold: differs between the runs.</p>"
+    )
+    title = f"Sweep report: {sweep.sweep_dir.name}"
+    body = [
+        f"<h1>{_esc(title)}</h1>",
+        f"<p class='muted'>{_esc(sweep.sweep_dir)} — written "
+        f"{time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}</p>",
+        "<nav><a href='#runs'>Runs</a> <a href='#plots'>Plots</a> <a href='#metrics'>"
+        "Metrics</a></nav>",
+        "<section id='runs'><h2>Runs</h2>"
+        + _sweep_intro(sweep)
+        + _sweep_runs_table(sweep, sweep.sweep_dir)
+        + "</section>",
+        "<section id='plots'><h2>Plots</h2>"
+        + _figures_html(sweep, figures, FILES_DIR)
+        + "</section>",
+        "<section id='metrics'><h2>Metrics of the finished runs</h2>"
+        + (metrics_table if done else "<p class='muted'>No run has finished yet.</p>")
+        + "</section>",
+    ]
+    path = sweep.sweep_dir / REPORT
+    _write_text(path, _page(title, body))
+    return path
+
+
+def write_sweep_report(sweep_dir: Path) -> Path:
+    """Write ``sweep_dir/report.html`` (and its plots) from the job folders on disk."""
+    sweep = read_sweep(sweep_dir)
+    return _write_sweep_page(sweep, sweep_figures(sweep))
