@@ -3,12 +3,17 @@
 Reads: rectified stereo pairs, left and right (H, W, 3) uint8 images of one size whose
 epipolar lines are the image rows (a scene point at column u in the left image is at column
 u - d in the right one, d >= 0), the left camera's K and the baseline in metres.  In the
-pipeline (:func:`plan_sgbm`) the pairs are the built-in indoor scene's renders
-(``RenderedView.rgb`` / ``rgb_right``, ``stereo_baseline_m``).  Writes: one
+pipeline (:func:`plan_sgbm`) the pairs are ``dataset=stereo``'s
+:class:`~tasks.dataset_stereo.StereoPair` artifacts (a folder of pairs; depth only where
+the focal length and baseline are known, else the disparity alone) or the built-in indoor
+scene's renders (``RenderedView.rgb`` / ``rgb_right``, ``stereo_baseline_m``).  Writes: one
 :class:`StereoDepth` per pair (left-view disparity in pixels, z-depth in metres, a confidence
-map) and a :class:`~tasks.artifacts.Metrics` comparing them with ground truth;
-:func:`read_middlebury_pair` reads the Middlebury 2001 / 2003 pairs of
-``../shared/data/middlebury_stereo`` and :func:`disparity_metrics` scores a disparity map.
+map), ``stereo.metrics`` comparing them with the ground-truth disparity
+(``stereo.<pair>.bad1`` ...) and, for the built-in scene, ``stereo.cloud_metrics``: the
+maps' points against the ground-truth mesh, split by object (``stereo.cloud.<object>.*``,
+:func:`tasks.evaluate.cloud_metrics`); :func:`read_middlebury_pair` reads the Middlebury
+2001 / 2003 pairs of ``../shared/data/middlebury_stereo`` and :func:`disparity_metrics`
+scores a disparity map.
 
 From OpenCV: the matching itself, ``cv2.StereoSGBM`` (Birchfield-Tomasi pixel cost on the
 clipped x-derivative and the intensities, summed over a ``block_size`` window, semi-global
@@ -86,7 +91,14 @@ DEFAULT_PARAMS: dict = {
     "wm_step_px": 1.0,  # disparity histogram bin of the weighted median
     "smooth_radius": 2,  # sub-pixel smoothing: edge-aware mean over this radius (px); 0: off
     "smooth_max_diff_px": 0.5,  # ... replacing a disparity only where it moves less than this
+    # --- evaluation of the stereo clouds (stereo.cloud_metrics, built-in scene) ------------
+    "tau_m": 0.005,  # distance threshold of precision / completeness / F-score
+    "eval_spacing_m": 0.0025,  # spacing of the ground-truth surface samples
+    "eval_stride": 2,  # use every n-th pixel (both directions) of each depth map
+    "eval_min_confidence": 0.0,  # evaluate pixels with at least this confidence (filled: <= 0.1)
 }
+EVAL_KEYS = ["tau_m", "eval_spacing_m", "eval_stride", "eval_min_confidence"]
+SGBM_KEYS = [k for k in DEFAULT_PARAMS if k not in EVAL_KEYS]
 
 MODES = {
     "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
@@ -766,6 +778,51 @@ def _read_gt(path: Path, scale: float) -> np.ndarray:
     return gt
 
 
+def find_middlebury_files(folder: str | Path) -> tuple[Path, Path, Path | None, float | None]:
+    """``(left, right, ground truth or None, its scale or None)`` of a Middlebury pair folder.
+
+    Layouts: :data:`MIDDLEBURY_LAYOUTS`, a pair with its ground truth first.  InputError naming
+    the folder when it is none, naming the missing right image when only a left one is there.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a folder with a Middlebury stereo pair")
+    for left_name, right_name, gt_name, scale in MIDDLEBURY_LAYOUTS:  # with ground truth
+        if all((folder / n).is_file() for n in (left_name, right_name, gt_name)):
+            return folder / left_name, folder / right_name, folder / gt_name, scale
+    for left_name, right_name, _, _ in MIDDLEBURY_LAYOUTS:  # a pair without ground truth
+        if (folder / left_name).is_file() and (folder / right_name).is_file():
+            return folder / left_name, folder / right_name, None, None
+    for left_name, right_name, _, _ in MIDDLEBURY_LAYOUTS:
+        if (folder / left_name).is_file():
+            raise InputError(
+                f"{folder / right_name}: right image missing (the left image "
+                f"{folder / left_name} is there)"
+            )
+    layouts = sorted({f"{a} + {b}" for a, b, _, _ in MIDDLEBURY_LAYOUTS})
+    raise InputError(f"{folder}: no stereo pair found (looked for {layouts})")
+
+
+def read_gt_disparity(path: str | Path, scale: float) -> np.ndarray:
+    """(H, W) float32 px of a ground-truth disparity file, NaN where unknown.
+
+    ``.npy``: float disparities (NaN or <= 0 unknown); an image (8 / 16-bit PNG, PGM): stored
+    value / ``scale``, 0 unknown.
+    """
+    path = Path(path)
+    if path.suffix.lower() == ".npy":
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{path}: not a readable .npy disparity map ({exc})") from exc
+        if arr.ndim != 2 or arr.dtype.kind not in "fiu":
+            raise InputError(f"{path}: a disparity map must be (H, W) numbers, got {arr.shape}")
+        gt = arr.astype(np.float32)
+        gt[~(gt > 0)] = np.nan
+        return gt
+    return _read_gt(path, scale)
+
+
 def read_middlebury_pair(folder: str | Path):
     """A Middlebury 2001 / 2003 pair: ``(left, right, gt_disparity, meta)``.
 
@@ -775,23 +832,7 @@ def read_middlebury_pair(folder: str | Path):
     values per pixel of disparity).  Layouts: :data:`MIDDLEBURY_LAYOUTS`.
     """
     folder = Path(folder)
-    if not folder.is_dir():
-        raise InputError(f"{folder}: not a folder with a Middlebury stereo pair")
-    found = None
-    for names in MIDDLEBURY_LAYOUTS:  # a pair with its ground truth first
-        if all((folder / n).is_file() for n in names[:3]):
-            found = names
-            break
-    if found is None:  # a pair without ground truth
-        for left_name, right_name, _, _ in MIDDLEBURY_LAYOUTS:
-            if (folder / left_name).is_file() and (folder / right_name).is_file():
-                found = (left_name, right_name, None, None)
-                break
-    if found is None:
-        layouts = sorted({f"{a} + {b}" for a, b, _, _ in MIDDLEBURY_LAYOUTS})
-        raise InputError(f"{folder}: no stereo pair found (looked for {layouts})")
-    lp, rp = folder / found[0], folder / found[1]
-    gp, scale = (folder / found[2], found[3]) if found[2] else (None, None)
+    lp, rp, gp, scale = find_middlebury_files(folder)
     left, right = read_stereo_pair(lp, rp)
     gt = None
     if gp is not None:
@@ -826,7 +867,7 @@ def colorize_disparity(disp: np.ndarray, d_max: float | None = None) -> np.ndarr
 # Stage wiring: config schemas and planners (declarative; the engine runs the tasks)
 # ------------------------------------------------------------------------------------------
 
-VERSION = {"sgbm": "1", "metrics": "1"}
+VERSION = {"sgbm": "1", "metrics": "1", "pair_metrics": "1", "cloud_metrics": "1"}
 N_EXPORTED = 4  # disparity pictures written under stereo/ (the first views)
 
 SgbmStereoConfig = schema("SgbmStereoConfig", "tasks.stereo:plan_sgbm", DEFAULT_PARAMS)
@@ -913,15 +954,147 @@ def export_metrics(metrics: Metrics, run_dir: Path) -> dict:
     return {}  # merged into metrics.json by the engine
 
 
+def _pair_task(params: dict, pair) -> StereoDepth:
+    """A generic pair (``dataset=stereo``'s StereoPair): depth where focal and baseline are
+    known, else the disparity alone (depth NaN)."""
+    K = np.asarray(pair.K, np.float64)
+    if np.isfinite(K).all() and np.isfinite(pair.baseline_m):
+        return stereo_depth(pair.left, pair.right, K, pair.baseline_m, params, name=pair.name)
+    out = _compute(pair.left, pair.right, params)
+    h, w = out["disparity_px"].shape
+    log.info(
+        "stereo %s: %dx%d, disparities %d..%d, %.1f %% matched, %.1f %% filled, %.2f s "
+        "(no focal length / baseline: disparity only)",
+        pair.name,
+        w,
+        h,
+        out["min_disparity"],
+        out["min_disparity"] + out["num_disparities"] - 1,
+        100 * out["consistent"].mean(),
+        100 * out["filled"].mean(),
+        out["seconds"],
+    )
+    return StereoDepth(
+        name=pair.name,
+        disparity_px=out["disparity_px"],
+        depth_z_m=np.full((h, w), np.nan, np.float32),
+        confidence=out["confidence"],
+        K=K,
+        cam_from_world=np.full((3, 4), np.nan),
+        baseline_m=float("nan"),
+        filled=out["filled"],
+        min_disparity=int(out["min_disparity"]),
+        num_disparities=int(out["num_disparities"]),
+        seconds=float(out["seconds"]),
+    )
+
+
+def _pair_metrics_task(params: dict, depths: list, pairs: list) -> Metrics:
+    """``stereo.<pair>.bad1`` / ``bad2`` / ``coverage`` / ``mae_px`` where a pair has ground
+    truth, ``stereo.<pair>.valid_share`` for every pair, means over the pairs with GT."""
+    values: dict = {}
+    rows = []
+    for sd, pair in zip(depths, pairs):
+        values[f"stereo.{sd.name}.valid_share"] = float(np.isfinite(sd.disparity_px).mean())
+        gt = np.asarray(pair.gt_disparity_px)
+        if gt.size == 0:
+            continue
+        m = disparity_metrics(sd.disparity_px, gt)
+        row = {k: m[k] for k in ("bad1", "bad2", "coverage", "mae_px")}
+        rows.append(row)
+        for k, v in row.items():
+            values[f"stereo.{sd.name}.{k}"] = v
+    for k in ("bad1", "bad2", "coverage", "mae_px"):
+        vals = [r[k] for r in rows if np.isfinite(r[k])]
+        values[f"stereo.{k}"] = float(np.mean(vals)) if vals else float("nan")
+    values["stereo.views"] = len(rows)
+    log.info(
+        "stereo: %d pairs, %d with ground truth, bad1 %.2f %%",
+        len(depths),
+        len(rows),
+        100 * values["stereo.bad1"],
+    )
+    return Metrics(values=values)
+
+
+def stereo_cloud_points(sd: StereoDepth, stride: int = 1, min_confidence: float = 0.0):
+    """(N, 3) world points (frame of ``sd.cam_from_world``, metres) of a stereo depth map,
+    every ``stride``-th pixel with confidence >= ``min_confidence``."""
+    from tasks.artifacts import DepthMap
+    from tasks.depth_camera import frame_points
+
+    z = np.asarray(sd.depth_z_m, np.float32)
+    if min_confidence > 0:
+        z = np.where(np.asarray(sd.confidence) >= min_confidence, z, np.nan).astype(np.float32)
+    dm = DepthMap(name=sd.name, depth_z_m=z, K=sd.K, cam_from_world=sd.cam_from_world, units="m")
+    return frame_points(dm, int(stride))
+
+
+def _cloud_metrics_task(params: dict, depths: list, meta) -> Metrics:
+    """``stereo.cloud.*``: the stereo maps' points against the ground-truth mesh, per object.
+
+    The built-in scene's stereo maps are posed by the true cameras (metres, ground-truth
+    frame), so no alignment is needed: :func:`tasks.depth_camera.gt_cloud_metrics`
+    (``tasks.evaluate.cloud_metrics``: accuracy, completeness, F-score at ``tau_m``, overall,
+    per object and for the textured objects).
+    """
+    from tasks.depth_camera import gt_cloud_metrics
+
+    stride, conf = int(params["eval_stride"]), float(params["eval_min_confidence"])
+    pts = [stereo_cloud_points(sd, stride, conf) for sd in depths]
+    pts = np.concatenate(pts) if pts else np.zeros((0, 3))
+    m = gt_cloud_metrics(pts, meta, None, params["tau_m"], params["eval_spacing_m"])
+    log.info(
+        "stereo cloud: %d points, F %.3f, completeness %.3f, median accuracy %.2f mm",
+        len(pts),
+        m["fscore"],
+        m["completeness"],
+        1000 * m["accuracy_median_m"],
+    )
+    return Metrics(values={f"stereo.cloud.{k}": v for k, v in m.items()})
+
+
 def plan_sgbm(cfg: dict, g) -> dict:
-    """One SGBM task per stereo pair of the dataset, then metrics against ground truth."""
+    """One SGBM task per stereo pair of the dataset, then metrics against ground truth.
+
+    The pairs: ``dataset=stereo``'s ``stereo_pairs`` (:class:`tasks.dataset_stereo.StereoPair`)
+    or the built-in scene's renders (``rgb`` / ``rgb_right``).  Returns ``{"depths",
+    "metrics"[, "cloud_metrics"]}``; ``depths`` are :class:`StereoDepth` (metres, left camera;
+    for the built-in scene posed by the true cameras).
+    """
     params = resolve_params(cfg)
+    sgbm = {k: params[k] for k in SGBM_KEYS}
     ds = g.stage("dataset")
+    pairs = list(ds.get("stereo_pairs") or [])
     renders = list(ds.get("renders") or [])
+    if pairs:
+        names = [n.label[len("dataset.stereo_pair[") : -1] for n in pairs]
+        depths = [
+            g.task(
+                _pair_task,
+                name="stereo.sgbm",
+                version=VERSION["sgbm"],
+                params=sgbm,
+                inputs={"pair": node},
+                label=f"stereo.sgbm[{name}]",
+                exports=export_disparity if i < N_EXPORTED else None,
+                describes=f"stereo pair {name}",
+            )
+            for i, (name, node) in enumerate(zip(names, pairs))
+        ]
+        metrics = g.task(
+            _pair_metrics_task,
+            name="stereo.metrics",
+            version=VERSION["pair_metrics"],
+            inputs={"depths": depths, "pairs": pairs},
+            exports=export_metrics,
+            describes=f"{len(depths)} stereo pairs",
+        )
+        return {"depths": depths, "metrics": metrics}
     if not renders:
         raise InputError(
-            "stereo needs stereo pairs: the dataset has no rectified stereo views (renders); "
-            "use the built-in scene (dataset=indoor)"
+            "stereo needs stereo pairs: the dataset has no rectified stereo views; use "
+            "dataset=stereo (a folder of pairs) or the built-in scene (dataset=indoor)"
         )
     names = [v["name"] for v in ds.get("views", [])]
     if len(names) != len(renders):
@@ -931,7 +1104,7 @@ def plan_sgbm(cfg: dict, g) -> dict:
             _stereo_task,
             name="stereo.sgbm",
             version=VERSION["sgbm"],
-            params=params,
+            params=sgbm,
             inputs={"view": node},
             label=f"stereo.sgbm[{name}]",
             exports=export_disparity if i < N_EXPORTED else None,
@@ -947,4 +1120,21 @@ def plan_sgbm(cfg: dict, g) -> dict:
         exports=export_metrics,
         describes=f"{len(depths)} stereo pairs",
     )
-    return {"depths": depths, "metrics": metrics}
+    out = {"depths": depths, "metrics": metrics}
+    if _configured(g, "ingest"):  # the built-in scene's ground-truth mesh, per object
+        out["cloud_metrics"] = g.task(
+            _cloud_metrics_task,
+            name="stereo.cloud_metrics",
+            version=VERSION["cloud_metrics"],
+            params={k: params[k] for k in EVAL_KEYS},
+            inputs={"depths": depths, "meta": g.stage("ingest")["meta"]},
+            exports=export_metrics,
+            describes=f"{len(depths)} stereo depth maps vs the ground-truth mesh",
+        )
+    return out
+
+
+def _configured(g, stage: str) -> bool:
+    config = getattr(g, "config", None) or {}
+    section = config.get(stage)
+    return isinstance(section, dict) and bool(section.get("impl"))

@@ -147,6 +147,29 @@ def test_planner_needs_stereo_pairs():
         S.plan_sgbm(dict(S.DEFAULT_PARAMS), G())
 
 
+def test_evaluation_keys_do_not_touch_the_matching_tasks():
+    class G:
+        config = {"ingest": {"impl": "tasks.ingest:plan_ingest"}}
+
+        def __init__(self):
+            self.declared = {}
+
+        def stage(self, name):
+            views = [{"name": f"view_{i:03d}"} for i in range(2)]
+            return {"views": views, "renders": ["r0", "r1"], "meta": "meta"}
+
+        def task(self, fn, **kw):
+            self.declared[kw.get("label") or kw["name"]] = kw
+            return kw.get("label") or kw["name"]
+
+    g = G()
+    out = S.plan_sgbm({**S.DEFAULT_PARAMS, "tau_m": 0.01}, g)
+    assert out["depths"] == ["stereo.sgbm[view_000]", "stereo.sgbm[view_001]"]
+    sgbm = g.declared["stereo.sgbm[view_000]"]["params"]
+    assert not set(S.EVAL_KEYS) & set(sgbm) and set(sgbm) == set(S.SGBM_KEYS)
+    assert g.declared["stereo.cloud_metrics"]["params"]["tau_m"] == 0.01
+
+
 def test_pipeline_on_the_indoor_scene(tmp_path):
     from pipeline.app import run
 
@@ -172,6 +195,12 @@ def test_pipeline_on_the_indoor_scene(tmp_path):
     # a small, blurry 160x120 rendering: looser than the full-size scene (about 5 %)
     assert m["stereo.bad1"] < 0.25 and m["stereo.coverage"] > 0.95
     assert m["stereo.absrel"] < 0.08
+    # the maps' points against the ground-truth mesh, split by object (no alignment: the
+    # renders' poses are the true ones)
+    assert "stereo.cloud_metrics" in labels
+    for obj in ("block", "box", "sphere", "textured"):
+        assert f"stereo.cloud.{obj}.completeness" in m, sorted(m)
+    assert m["stereo.cloud.points"] > 0 and m["stereo.cloud.accuracy_median_m"] < 0.01
     assert (tmp_path / "run" / "stereo" / "view_000_disparity.png").is_file()
     depth_mm = cv2.imread(str(tmp_path / "run" / "stereo" / "view_000_depth_mm.png"), -1)
     assert depth_mm.dtype == np.uint16 and depth_mm.shape == (120, 160)

@@ -1,0 +1,710 @@
+"""Fusion stage ``fuse=hybrid``: MVS points where MVS is confident, depth-camera / stereo points
+where MVS has no support, each point tagged with its source; and the evaluation.
+
+Reads
+    * everything ``fuse=depth`` reads (:mod:`tasks.fuse`): the filtered densify
+      :class:`~tasks.artifacts.DepthMap` of every used view, the colour images, the
+      :class:`~tasks.artifacts.SparseModel` and :class:`~tasks.artifacts.ViewSelection`;
+    * with ``depth_camera`` configured (``use_depth_camera``): its ``depth_camera.frame[<name>]``
+      DepthMaps (model frame, model units) and ``depth_camera.scale``;
+    * with ``stereo`` configured (``use_stereo``): its ``stereo.sgbm[<name>]``
+      :class:`~tasks.stereo.StereoDepth` maps (metric z-depth in the left camera of view
+      ``<name>``, which must be a view of the SfM model: its pose in the model frame is the
+      model's).
+
+Writes
+    * ``fuse.points``: the MVS cloud, exactly ``fuse=depth``'s task (same name, version,
+      params and inputs, hence the same cache key: a run of ``fuse=depth`` with the same
+      values already computed it); not exported here;
+    * ``fuse.stereo_scale`` (with stereo): :class:`~tasks.artifacts.Metrics`
+      ``dense.stereo.model_per_m`` (model units per metre the stereo depths are multiplied by)
+      and ``dense.stereo.scale_source``: 0 the model is metric (1), 1 the depth camera's
+      ``scale.model_to_m``, 2 estimated in this run: per view the median of
+      ``z_MVS / z_stereo`` over the pixels where both maps have depth, combined over views
+      by a weighted median then Huber IRLS on the log (``depth_camera.combine_scales``);
+      ``dense.stereo.scale_views`` and ``dense.stereo.scale_spread`` then say how well
+      the views agree;
+    * ``fuse.hybrid``: the :class:`~tasks.artifacts.PointCloud` with ``source`` 0 (MVS), 1
+      (depth camera), 2 (stereo); export ``dense.ply`` (binary PLY: position, normal, colour,
+      ``uchar source``);
+    * ``dense.metrics``: ``dense.*`` of :func:`tasks.fuse.dense_metrics` for the hybrid cloud,
+      ``dense.source.<mvs|depth_camera|stereo>`` (share of the points) and ``..._points``
+      (counts), and with ``compare_mvs`` the MVS cloud's own ``dense.*`` as
+      ``dense.mvs_only.*`` (``fuse=depth``'s ``dense.metrics`` task, same key, usually cached).
+
+Method (hand-written numpy / scipy; the MVS cloud and the consistency test are
+:func:`tasks.fuse.fuse_depth_maps`):
+
+1. MVS cloud: ``fuse=depth`` on the densify depth maps (``min_views``, ``max_rel_depth``, ...).
+2. Auxiliary maps in the model frame: depth-camera frames as they are; stereo maps with the
+   model pose of their view, depth times ``model_per_m``, pixels below
+   ``stereo_min_confidence`` dropped (hole-filled pixels have confidence <= 0.1), every
+   ``stereo_stride``-th pixel, normals from the depth (``depth_camera.depth_normals``).
+3. Consistency: :func:`tasks.fuse.fuse_depth_maps` over all auxiliary maps together: a pixel is
+   kept when ``aux_min_views`` maps (itself included) agree on its depth within
+   ``aux_max_rel_depth`` and normal within ``aux_max_normal_deg``; merged per voxel of
+   ``aux_voxel_px`` median auxiliary pixel footprints.  A merged point's source is 1 when a
+   depth-camera frame contributed to its voxel, else 2.
+4. Support: an auxiliary point with an MVS point within ``support_voxels`` auxiliary voxels
+   (scipy k-d tree) is where MVS already has the surface: dropped; with
+   ``prefer_depth_camera`` a stereo point within that radius of a depth-camera point too
+   (the depth camera is the more accurate source where both see: on the built-in scene
+   median 0.47 mm against stereo's 0.78 mm on the textured objects).
+5. Visibility (free space): an auxiliary point X that projects, in ``free_space_min_views`` or
+   more MVS depth maps j, in front of the MVS surface j saw there
+   (``z_j(X) < (1 - free_space_rel) D_j``) lies in space camera j saw through: dropped.
+6. The cloud is the MVS cloud (unchanged) followed by the kept auxiliary points; visibility
+   lists refer to the model's views (an auxiliary map's view is the view of the same name).
+
+Shapes: points (P, 3) float32 model frame, normals (P, 3), colours (P, 3) uint8, source (P,)
+int8; depth maps (H, W) z-depth in model units.  Conventions: :mod:`tasks.geometry`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from tasks import fuse
+from tasks._config import schema, with_defaults
+from tasks.artifacts import DatasetMeta, DepthMap, InputError, Metrics, PointCloud, SparseModel
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str], None] | None
+
+SOURCE_MVS, SOURCE_DEPTH_CAMERA, SOURCE_STEREO = 0, 1, 2
+SOURCE_NAMES = {SOURCE_MVS: "mvs", SOURCE_DEPTH_CAMERA: "depth_camera", SOURCE_STEREO: "stereo"}
+
+DEFAULT_PARAMS: dict = {
+    # --- MVS cloud: the keys of fuse=depth (tasks/fuse.py), same meaning and defaults ------
+    **{k: fuse.DEFAULT_PARAMS[k] for k in fuse.FUSE_KEYS},
+    # --- which auxiliary sources --------------------------------------------------------
+    "use_depth_camera": "auto",  # auto: when depth_camera is configured | true | false
+    "use_stereo": "auto",  # auto: when stereo is configured | true | false
+    # --- auxiliary points ---------------------------------------------------------------
+    "aux_min_views": 2,  # auxiliary maps (the point's own included) that must agree
+    "aux_max_rel_depth": 0.01,  # |z_j - z| / z for agreement between auxiliary maps
+    "aux_max_normal_deg": 45.0,  # normal angle for agreement (depth-camera normals are noisy)
+    "aux_voxel_px": 1.0,  # voxel side in median auxiliary pixel footprints (z / f)
+    "stereo_min_confidence": 0.3,  # stereo pixels below this are not used (filled: <= 0.1)
+    "stereo_stride": 2,  # use every n-th stereo pixel in both directions (1: all)
+    "prefer_depth_camera": True,  # stereo points only where depth-camera points are not either
+    "support_voxels": 1.5,  # an MVS point within this many auxiliary voxels: supported
+    "free_space_rel": 0.02,  # in front of an MVS depth D by more than this share of D ...
+    "free_space_min_views": 1,  # ... in this many MVS depth maps: a free-space violation
+    "compare_mvs": True,  # also report the MVS cloud's own dense.* as dense.mvs_only.*
+    # --- evaluation (dense.metrics), as fuse=depth ---------------------------------------
+    **{k: fuse.DEFAULT_PARAMS[k] for k in fuse.EVAL_KEYS},
+}
+
+_KEYS = list(DEFAULT_PARAMS)
+AUX_KEYS = _KEYS[_KEYS.index("aux_min_views") : _KEYS.index("compare_mvs")]
+EVAL_KEYS = list(fuse.EVAL_KEYS)
+
+
+def _params(params: dict | None) -> dict:
+    p = with_defaults(DEFAULT_PARAMS, params, "fuse")
+    for key in ("use_depth_camera", "use_stereo"):
+        v = str(p[key]).lower()
+        if v not in ("auto", "true", "false"):
+            raise InputError(f"fuse.{key}={p[key]!r}: use auto, true or false")
+        p[key] = v
+    if not float(p["support_voxels"]) >= 0:
+        raise InputError(f"fuse.support_voxels={p['support_voxels']} must be >= 0")
+    return p
+
+
+# ------------------------------------------------------------------------------------------
+# Auxiliary maps
+# ------------------------------------------------------------------------------------------
+
+
+def resample_colour(rgb: np.ndarray, K_colour: np.ndarray, K_grid: np.ndarray, shape) -> np.ndarray:
+    """(h, w, 3) uint8 colour on another pixel grid of the same camera centre and orientation.
+
+    A grid pixel x sees colour pixel ``K_colour K_grid^-1 x`` (bilinear); ``shape`` = (h, w).
+    """
+    import cv2
+
+    H = np.asarray(K_colour, np.float64) @ np.linalg.inv(np.asarray(K_grid, np.float64))
+    h, w = int(shape[0]), int(shape[1])
+    return cv2.warpPerspective(
+        np.ascontiguousarray(rgb),
+        H,
+        (w, h),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+
+
+def stereo_to_model(
+    sd,
+    cam_from_world: np.ndarray,
+    model_per_m: float,
+    min_confidence: float,
+    units: str,
+    stride: int = 1,
+) -> DepthMap:
+    """A :class:`~tasks.stereo.StereoDepth` (metres, left camera) as a model-frame DepthMap.
+
+    ``cam_from_world`` (3, 4): the left camera in the model frame; depth in model units
+    ``z_m * model_per_m``; pixels with ``confidence < min_confidence`` become NaN; ``stride``
+    keeps every n-th pixel (pixel (u, v) of the result is (n u, n v) of the map: K scaled by
+    1 / n, pixel centres stay where they are).
+    """
+    from tasks.depth_camera import depth_normals
+
+    n = max(1, int(stride))
+    z = np.asarray(sd.depth_z_m, np.float32)[::n, ::n] * np.float32(model_per_m)
+    conf = np.asarray(sd.confidence, np.float32)[::n, ::n]
+    z = np.where(np.isfinite(z) & (z > 0) & (conf >= min_confidence), z, np.nan).astype(np.float32)
+    K = np.diag([1.0 / n, 1.0 / n, 1.0]) @ np.asarray(sd.K, np.float64)
+    return DepthMap(
+        name=sd.name,
+        depth_z_m=z,
+        confidence=np.where(np.isfinite(z), conf, 0.0).astype(np.float32),
+        normals_cam=depth_normals(z, K),
+        K=K,
+        cam_from_world=np.asarray(cam_from_world, np.float64),
+        sources=[sd.name],
+        units=units,
+        method="stereo",
+    )
+
+
+def estimate_stereo_scale(
+    stereo: Sequence, mvs_maps: Sequence[DepthMap]
+) -> tuple[float, float, int]:
+    """Model units per metre of stereo depths from the MVS depth of the same views.
+
+    Per view (a stereo map and an MVS map of the same name and grid) the median of
+    ``z_MVS / z_stereo_m`` over the pixels where both have depth (at least 100 of them);
+    combined by :func:`tasks.depth_camera.combine_scales` weighted by the pixel counts.
+    Returns ``(model_per_m, spread (MAD of log ratios), views used)``.
+    """
+    from tasks.depth_camera import combine_scales
+
+    by_name = {dm.name: dm for dm in mvs_maps}
+    ratios, weights = [], []
+    for sd in stereo:
+        dm = by_name.get(sd.name)
+        if dm is None:
+            continue
+        a = np.asarray(dm.depth_z_m, np.float64)
+        b = np.asarray(sd.depth_z_m, np.float64)
+        if a.shape != b.shape:
+            continue
+        ok = np.isfinite(a) & np.isfinite(b) & (a > 0) & (b > 0)
+        if ok.sum() < 100:
+            continue
+        ratios.append(float(np.median(a[ok] / b[ok])))
+        weights.append(int(ok.sum()))
+    if not ratios:
+        raise InputError(
+            "fuse=hybrid: cannot scale the stereo depths: the model is not metric, no "
+            "depth_camera gives the scale and no stereo view shares depth with an MVS map"
+        )
+    s, spread = combine_scales(ratios, weights, 0.01)
+    return float(s), float(spread), len(ratios)
+
+
+def stereo_scale_task(
+    params: dict,
+    stereo: list,
+    model: SparseModel,
+    depth_maps: list,
+    scale: Metrics | None = None,
+) -> Metrics:
+    """Task ``fuse.stereo_scale``: model units per metre for the stereo depths (see above)."""
+    if model.metric:
+        values = {"dense.stereo.model_per_m": 1.0, "dense.stereo.scale_source": 0}
+        how = "the model is metric"
+    elif scale is not None:
+        s = 1.0 / float(scale.values["scale.model_to_m"])
+        values = {"dense.stereo.model_per_m": s, "dense.stereo.scale_source": 1}
+        how = "the depth camera's scale"
+    else:
+        s, spread, n = estimate_stereo_scale(stereo, depth_maps)
+        values = {
+            "dense.stereo.model_per_m": s,
+            "dense.stereo.scale_source": 2,
+            "dense.stereo.scale_views": n,
+            "dense.stereo.scale_spread": spread,
+        }
+        how = f"estimated against the MVS depth of {n} views (spread {spread:.2g})"
+    log.info(
+        "fuse=hybrid: stereo depth x %.6g model units per metre (%s)",
+        values["dense.stereo.model_per_m"],
+        how,
+    )
+    return Metrics(values=values)
+
+
+# ------------------------------------------------------------------------------------------
+# Hybrid fusion
+# ------------------------------------------------------------------------------------------
+
+
+def free_space_violations(
+    points: np.ndarray, depth_maps: Sequence[DepthMap], rel: float
+) -> np.ndarray:
+    """(N,) int: in how many maps the (N, 3) model-frame points lie in front of the surface.
+
+    A point projecting into map j at a pixel with depth D (nearest pixel), at z-depth
+    ``0 < z < (1 - rel) D``, lies in the free space between camera j and what it saw.
+    """
+    count = np.zeros(len(points), np.int32)
+    if len(points) == 0:
+        return count
+    for dm in depth_maps:
+        D = np.asarray(dm.depth_z_m, np.float64)
+        if D.size == 0:
+            continue
+        u, v, z = fuse._project(points, np.asarray(dm.K, np.float64), np.asarray(dm.cam_from_world))
+        h, w = D.shape
+        ui, vi = np.rint(u), np.rint(v)
+        ok = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+        d = D[np.where(ok, vi, 0).astype(np.int64), np.where(ok, ui, 0).astype(np.int64)]
+        with np.errstate(invalid="ignore"):
+            count += ok & np.isfinite(d) & (z < (1.0 - rel) * d)
+    return count
+
+
+def _median_footprint(maps: Sequence[DepthMap], roi=None) -> float:
+    """Median pixel footprint z / f (model units) of the maps' valid pixels (inside ``roi``)."""
+    from tasks.views import points_in_box
+
+    feet = []
+    for dm in maps:
+        z = np.asarray(dm.depth_z_m, np.float64)
+        vv, uu = np.nonzero(np.isfinite(z))
+        step = max(1, len(vv) // 5000)
+        vv, uu = vv[::step], uu[::step]
+        K = np.asarray(dm.K, np.float64)
+        zz = z[vv, uu]
+        if roi is not None and len(zz):
+            X = fuse.backproject_map(z, K, np.asarray(dm.cam_from_world, np.float64))[vv, uu]
+            zz = zz[points_in_box(X, *roi)]
+        if zz.size:
+            feet.append(zz / (0.5 * (K[0, 0] + K[1, 1])))
+    return float(np.median(np.concatenate(feet))) if feet else float("nan")
+
+
+def hybrid_fusion(
+    mvs: PointCloud,
+    mvs_maps: Sequence[DepthMap],
+    aux_maps: Sequence[DepthMap],
+    aux_colours: Sequence[np.ndarray | None],
+    aux_sources: Sequence[int],
+    params: dict | None = None,
+    roi=None,
+    aux_view_index: Sequence[int] | None = None,
+    progress: Progress = None,
+) -> PointCloud:
+    """The MVS cloud plus the auxiliary points where MVS has no support (module docstring).
+
+    ``mvs``: the MVS PointCloud (model frame); ``mvs_maps``: the MVS depth maps (free-space
+    test); ``aux_maps``: model-frame DepthMaps of the depth camera / stereo with their
+    colours (each (H, W, 3) uint8 on the map's grid, or None) and ``aux_sources`` (1 or 2
+    each); ``aux_view_index``: per auxiliary map the index of its view in ``mvs.names``
+    (-1: none); ``roi`` as :func:`tasks.fuse.fuse_depth_maps`.
+    """
+    from scipy.spatial import cKDTree
+
+    p = _params(params)
+    n_aux = len(aux_maps)
+    aux_sources = np.asarray(aux_sources, np.int8)
+    if len(aux_sources) != n_aux or len(aux_colours) != n_aux:
+        raise ValueError(f"{n_aux} auxiliary maps but {len(aux_sources)} sources / colours")
+    aux_view_index = np.full(n_aux, -1) if aux_view_index is None else np.asarray(aux_view_index)
+    usable = [k for k, dm in enumerate(aux_maps) if np.isfinite(dm.depth_z_m).any()]
+    foot = _median_footprint([aux_maps[k] for k in usable], roi)
+    empty = PointCloud(points_xyz=np.zeros((0, 3), np.float32))
+    if not usable or not np.isfinite(foot):
+        log.warning("fuse=hybrid: no auxiliary depth: the cloud is the MVS cloud")
+        aux = empty
+    else:
+        voxel = float(p["aux_voxel_px"]) * foot
+        aux_params = {
+            "min_views": int(p["aux_min_views"]),
+            "max_rel_depth": float(p["aux_max_rel_depth"]),
+            "max_normal_deg": float(p["aux_max_normal_deg"]),
+            "voxel_size": voxel,
+        }
+        aux = fuse.fuse_depth_maps(
+            [aux_maps[k] for k in usable],
+            [aux_colours[k] for k in usable],
+            aux_params,
+            roi,
+            view_index=usable,
+            progress=progress,
+        )
+    X = np.asarray(aux.points_xyz, np.float64).reshape(-1, 3)
+    n_consistent = len(X)
+    # source of a merged point: 1 when a depth-camera frame contributed, else 2
+    offsets = np.asarray(aux.vis_offsets, np.int64)
+    frames = np.asarray(aux.vis_views, np.int64)
+    if len(X):
+        owner = np.repeat(np.arange(len(X)), np.diff(offsets))
+        is_dc = np.zeros(len(X), bool)
+        np.logical_or.at(is_dc, owner, aux_sources[frames] == SOURCE_DEPTH_CAMERA)
+        src = np.where(is_dc, SOURCE_DEPTH_CAMERA, SOURCE_STEREO).astype(np.int8)
+        keep = np.ones(len(X), bool)
+        mvs_pts = np.asarray(mvs.points_xyz, np.float64).reshape(-1, 3)
+        if len(mvs_pts) and float(p["support_voxels"]) > 0:
+            r = float(p["support_voxels"]) * voxel
+            d, _ = cKDTree(mvs_pts).query(X, k=1, distance_upper_bound=r)
+            keep &= ~np.isfinite(d)  # no MVS point within r
+        is_st = src == SOURCE_STEREO
+        if p["prefer_depth_camera"] and is_st.any() and (keep & ~is_st).any():
+            # stereo only where the (more accurate) depth camera has no point either
+            r = float(p["support_voxels"]) * voxel
+            d, _ = cKDTree(X[keep & ~is_st]).query(X[is_st], k=1, distance_upper_bound=r)
+            keep[np.flatnonzero(is_st)[np.isfinite(d)]] = False
+        n_unsupported = int(keep.sum())
+        viol = free_space_violations(X[keep], mvs_maps, float(p["free_space_rel"]))
+        keep[np.flatnonzero(keep)[viol >= int(p["free_space_min_views"])]] = False
+        n_visible = int(keep.sum())
+    else:
+        src = np.zeros(0, np.int8)
+        keep = np.zeros(0, bool)
+        n_unsupported = n_visible = 0
+    log.info(
+        "fuse=hybrid: %d consistent auxiliary points, %d without MVS support, %d kept after "
+        "the free-space test; MVS %d points",
+        n_consistent,
+        n_unsupported,
+        n_visible,
+        len(mvs.points_xyz),
+    )
+    # visibility of the kept auxiliary points in model view indices
+    sel = np.flatnonzero(keep)
+    vis_lists = []
+    for i in sel:
+        views = aux_view_index[frames[offsets[i] : offsets[i + 1]]]
+        vis_lists.append(np.unique(views[views >= 0]).astype(np.int32))
+    aux_counts = np.array([len(v) for v in vis_lists], np.int64)
+    mvs_off = np.asarray(mvs.vis_offsets, np.int64)
+    if len(mvs_off) != len(mvs.points_xyz) + 1:
+        mvs_off = np.zeros(len(mvs.points_xyz) + 1, np.int64)
+    vis_offsets = np.concatenate([mvs_off, mvs_off[-1] + np.cumsum(aux_counts)])
+    vis_views = np.concatenate(
+        [np.asarray(mvs.vis_views, np.int32)[: mvs_off[-1]], *vis_lists]
+        if vis_lists
+        else [np.asarray(mvs.vis_views, np.int32)[: mvs_off[-1]]]
+    )
+    n_mvs = len(mvs.points_xyz)
+
+    def cat(a, b, dtype, width=None):
+        a = np.asarray(a, dtype)
+        b = np.asarray(b, dtype)
+        if width is not None:
+            a = a.reshape(-1, width) if len(a) == n_mvs else np.zeros((n_mvs, width), dtype)
+            b = b.reshape(-1, width)
+        return np.concatenate([a, b])
+
+    return PointCloud(
+        points_xyz=cat(mvs.points_xyz, X[sel], np.float32, 3),
+        normals=cat(mvs.normals, np.asarray(aux.normals).reshape(-1, 3)[sel], np.float32, 3),
+        colors=cat(mvs.colors, np.asarray(aux.colors).reshape(-1, 3)[sel], np.uint8, 3),
+        score=cat(
+            mvs.score if len(mvs.score) == n_mvs else np.zeros(n_mvs),
+            np.asarray(aux.score)[sel],
+            np.float32,
+        ),
+        source=np.concatenate([np.zeros(n_mvs, np.int8), src[sel]]),
+        vis_offsets=vis_offsets,
+        vis_views=vis_views.astype(np.int32),
+        names=list(mvs.names),
+        units=mvs.units,
+    )
+
+
+def write_cloud_ply_with_source(cloud: PointCloud, path: Path) -> None:
+    """Binary little-endian PLY: float x y z nx ny nz, uchar red green blue, uchar source."""
+    xyz = np.asarray(cloud.points_xyz, np.float32).reshape(-1, 3)
+    n = len(xyz)
+    nrm = np.asarray(cloud.normals, np.float32).reshape(-1, 3)
+    nrm = nrm if len(nrm) == n else np.zeros((n, 3), np.float32)
+    col = np.asarray(cloud.colors, np.uint8).reshape(-1, 3)
+    col = col if len(col) == n else np.full((n, 3), 128, np.uint8)
+    src = np.asarray(cloud.source, np.uint8).reshape(-1)
+    src = src if len(src) == n else np.zeros(n, np.uint8)
+    columns = [("x", "f4", "float"), ("y", "f4", "float"), ("z", "f4", "float")]
+    columns += [("nx", "f4", "float"), ("ny", "f4", "float"), ("nz", "f4", "float")]
+    columns += [("red", "u1", "uchar"), ("green", "u1", "uchar"), ("blue", "u1", "uchar")]
+    columns += [("source", "u1", "uchar")]
+    data = np.empty(n, dtype=[(c, "<" + t) for c, t, _ in columns])
+    for k, c in enumerate(("x", "y", "z")):
+        data[c] = xyz[:, k]
+        data["n" + c] = nrm[:, k]
+    for k, c in enumerate(("red", "green", "blue")):
+        data[c] = col[:, k]
+    data["source"] = src
+    header = ["ply", "format binary_little_endian 1.0"]
+    header += ["comment source: 0 MVS, 1 depth camera, 2 stereo", f"element vertex {n}"]
+    header += [f"property {ply} {c}" for c, _, ply in columns]
+    header.append("end_header")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(data.tobytes())
+
+
+def source_shares(cloud: PointCloud) -> dict:
+    """``dense.source.<name>`` (share of the points) and ``dense.source.<name>_points``."""
+    src = np.asarray(cloud.source).reshape(-1)
+    n = len(src)
+    out = {}
+    for code, name in SOURCE_NAMES.items():
+        k = int((src == code).sum())
+        out[f"dense.source.{name}_points"] = k
+        out[f"dense.source.{name}"] = k / n if n else float("nan")
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# Stage wiring
+# ------------------------------------------------------------------------------------------
+
+VERSION = {"hybrid": "1", "stereo_scale": "1", "metrics": "1"}
+
+HybridFuseConfig = schema("HybridFuseConfig", "tasks.fuse_hybrid:plan_hybrid", DEFAULT_PARAMS)
+CONFIGS = {("fuse", "hybrid"): HybridFuseConfig}
+
+
+def _hybrid_task(
+    params: dict,
+    mvs: PointCloud,
+    depth_maps: list,
+    images: list,
+    model: SparseModel,
+    selection,
+    frames: list | None = None,
+    stereo: list | None = None,
+    stereo_scale: Metrics | None = None,
+    progress=None,
+) -> PointCloud:
+    from tasks.views import roi_of
+
+    t0 = time.perf_counter()
+    params = _params(params)
+    index = {n: i for i, n in enumerate(model.names)}
+    by_name = {im.name: im for im in images}
+    aux_maps, aux_cols, aux_src, aux_view = [], [], [], []
+
+    def colour(name: str, K_grid, shape):
+        im, i = by_name.get(name), index.get(name)
+        if im is None or not im.ok or i is None:
+            return None
+        K = np.asarray(model.K[i], np.float64)
+        rgb = fuse.undistort_rgb(im.rgb, K, model.dist[i] if len(model.dist) else None)
+        return resample_colour(rgb, K, K_grid, shape)
+
+    for dm in frames or []:
+        z = np.asarray(dm.depth_z_m)
+        if z.size == 0 or not np.isfinite(np.asarray(dm.cam_from_world)).all():
+            continue  # a frame the depth camera stage could not register
+        aux_maps.append(dm)
+        aux_cols.append(colour(dm.name, dm.K, z.shape))
+        aux_src.append(SOURCE_DEPTH_CAMERA)
+        aux_view.append(index.get(dm.name, -1))
+    if stereo:
+        s = float(stereo_scale.values["dense.stereo.model_per_m"])
+        units = "m" if model.metric else "model"
+        for sd in stereo:
+            i = index.get(sd.name)
+            if i is None or not model.registered[i]:
+                log.warning("fuse=hybrid: stereo view %s is not in the SfM model: skipped", sd.name)
+                continue
+            dm = stereo_to_model(
+                sd,
+                model.cam_from_world[i],
+                s,
+                float(params["stereo_min_confidence"]),
+                units,
+                int(params["stereo_stride"]),
+            )
+            aux_maps.append(dm)
+            aux_cols.append(colour(sd.name, dm.K, dm.depth_z_m.shape))
+            aux_src.append(SOURCE_STEREO)
+            aux_view.append(i)
+    cloud = hybrid_fusion(
+        mvs,
+        depth_maps,
+        aux_maps,
+        aux_cols,
+        aux_src,
+        params,
+        roi_of(selection),
+        aux_view,
+        progress,
+    )
+    shares = source_shares(cloud)
+    log.info(
+        "fuse=hybrid: %d points (MVS %.1f %%, depth camera %.1f %%, stereo %.1f %%) in %.1f s",
+        len(cloud.points_xyz),
+        100 * shares["dense.source.mvs"],
+        100 * shares["dense.source.depth_camera"],
+        100 * shares["dense.source.stereo"],
+        time.perf_counter() - t0,
+    )
+    return cloud
+
+
+def _metrics_task(
+    params: dict,
+    cloud: PointCloud,
+    model: SparseModel,
+    meta: DatasetMeta,
+    selection,
+    depth_maps: list,
+    renders: list | None = None,
+    mvs_metrics: Metrics | None = None,
+) -> Metrics:
+    gt = {r.name: r.depth_z_m for r in renders} if renders else None
+    values = fuse.dense_metrics(cloud, model, meta, depth_maps, gt, params, selection)
+    values.update(source_shares(cloud))
+    if mvs_metrics is not None:
+        for k, v in mvs_metrics.values.items():
+            if k.startswith("dense."):
+                values["dense.mvs_only." + k[len("dense.") :]] = v
+    return Metrics(values=values)
+
+
+def export_cloud(cloud: PointCloud, run_dir: Path) -> dict:
+    write_cloud_ply_with_source(cloud, Path(run_dir) / "dense.ply")
+    return {"dense": "dense.ply"}
+
+
+def _configured(g, stage: str) -> bool:
+    section = g.config.get(stage)
+    return isinstance(section, dict) and bool(section.get("impl"))
+
+
+def _use(p: dict, key: str, g, stage: str, option: str) -> bool:
+    from pipeline.graph import PlanError
+
+    if p[key] == "false":
+        return False
+    if p[key] == "true" and not _configured(g, stage):
+        raise PlanError(f"fuse.{key}=true but no {stage} stage is configured (add {option})")
+    return _configured(g, stage)
+
+
+def plan_hybrid(cfg: dict, g) -> dict:
+    """``fuse.points`` (MVS, as fuse=depth), ``fuse.hybrid``, then ``dense.metrics``."""
+    from pipeline.graph import PlanError
+
+    p = _params({k: v for k, v in cfg.items() if k in DEFAULT_PARAMS})
+    use_dc = _use(p, "use_depth_camera", g, "depth_camera", "depth_camera=default")
+    use_st = _use(p, "use_stereo", g, "stereo", "stereo=sgbm")
+    if not (use_dc or use_st):
+        raise PlanError(
+            "fuse=hybrid adds depth-camera or stereo points where MVS has none, but neither "
+            "is in use: add depth_camera=default and/or stereo=sgbm (and leave "
+            "fuse.use_depth_camera / fuse.use_stereo at auto or true)"
+        )
+    dense = g.stage("densify")
+    if "depth_maps" not in dense or "names" not in dense:
+        raise PlanError(
+            "fuse=hybrid starts from MVS depth maps: it needs a densify option that makes "
+            "them (densify=planesweep)"
+        )
+    model = g.stage("sfm")["model"]
+    ingest = g.stage("ingest")
+    depth_maps = dense["depth_maps"]
+    names = list(dense["names"])
+    images = {im.label[len("ingest.image[") : -1]: im for im in ingest["images"]}
+    selection = dense.get("selection") or g.stage("views")["selection"]
+    mvs_inputs = {
+        "depth_maps": depth_maps,
+        "images": [images[n] for n in names],
+        "model": model,
+        "selection": selection,
+    }
+    # fuse=depth's own task: the same key, so the MVS cloud is shared with fuse=depth runs
+    mvs = g.task(
+        fuse._points_task,
+        name="fuse.points",
+        version=fuse.VERSION["points"],
+        params={k: p[k] for k in fuse.FUSE_KEYS},
+        inputs=mvs_inputs,
+        describes=f"{len(depth_maps)} depth maps",
+    )
+    inputs = {
+        "mvs": mvs,
+        "depth_maps": depth_maps,
+        "images": list(ingest["images"]),
+        "model": model,
+        "selection": selection,
+    }
+    described = []
+    if use_dc:
+        dc = g.stage("depth_camera")
+        inputs["frames"] = list(dc["frames"])
+        described.append(f"{len(dc['frames'])} depth-camera frames")
+    if use_st:
+        st = g.stage("stereo")
+        if "depths" not in st:
+            raise PlanError("fuse=hybrid: the stereo stage gives no depth maps ('depths')")
+        scale_inputs = {"stereo": list(st["depths"]), "model": model, "depth_maps": depth_maps}
+        if use_dc:
+            scale_inputs["scale"] = g.stage("depth_camera")["scale"]
+        inputs["stereo"] = list(st["depths"])
+        inputs["stereo_scale"] = g.task(
+            stereo_scale_task,
+            name="fuse.stereo_scale",
+            version=VERSION["stereo_scale"],
+            inputs=scale_inputs,
+            exports=fuse.export_metrics,
+            describes=f"{len(st['depths'])} stereo maps",
+        )
+        described.append(f"{len(st['depths'])} stereo maps")
+    cloud = g.task(
+        _hybrid_task,
+        name="fuse.hybrid",
+        version=VERSION["hybrid"],
+        params={k: p[k] for k in AUX_KEYS},
+        inputs=inputs,
+        exports=export_cloud,
+        describes=f"MVS cloud of {len(depth_maps)} depth maps + " + ", ".join(described),
+    )
+    m_inputs = {
+        "model": model,
+        "meta": ingest["meta"],
+        "selection": selection,
+        "depth_maps": depth_maps,
+    }
+    renders = g.stage("dataset").get("renders")
+    if renders:
+        by_name = {r.label[len("dataset.render[") : -1]: r for r in renders}
+        m_inputs["renders"] = [by_name[n] for n in names if n in by_name]
+    eval_params = {k: p[k] for k in EVAL_KEYS}
+    if p["compare_mvs"]:
+        # fuse=depth's dense.metrics (same key): the MVS-only figures beside the hybrid ones
+        m_inputs["mvs_metrics"] = g.task(
+            fuse._metrics_task,
+            name="dense.metrics",
+            version=fuse.VERSION["metrics"],
+            params=eval_params,
+            inputs={"cloud": mvs, **m_inputs},
+            label="dense.metrics[mvs_only]",
+            describes="MVS cloud",
+        )
+    metrics = g.task(
+        _metrics_task,
+        name="dense.metrics",
+        version="hybrid-" + VERSION["metrics"],
+        params=eval_params,
+        inputs={"cloud": cloud, **m_inputs},
+        exports=fuse.export_metrics,
+        describes="hybrid point cloud",
+    )
+    return {"cloud": cloud, "mvs_cloud": mvs, "metrics": metrics}

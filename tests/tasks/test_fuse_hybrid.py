@@ -1,0 +1,312 @@
+"""Tests of tasks.fuse_hybrid: MVS holes filled by a depth camera, free space, stereo scale,
+the source property in the PLY, planner errors (synthetic planes with known answers)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tasks import fuse
+from tasks import fuse_hybrid as FH
+from tasks.artifacts import DepthMap, InputError, Metrics, PointCloud, SparseModel
+from tasks.geometry import camera_center, intrinsics, look_at
+from tasks.stereo import StereoDepth
+
+HOLE = 0.15  # MVS has nothing on the square |x|, |y| < HOLE of the plane z = 0
+
+
+def plane_map(pose, K, w, h, height=0.0, keep=None, name="v", method="test") -> DepthMap:
+    """DepthMap of the world plane z = ``height`` seen by ``pose``; ``keep(X) -> bool`` masks."""
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+    R = pose[:, :3]
+    c = camera_center(pose)
+    d = rays @ R
+    lam = (height - c[2]) / d[..., 2]
+    depth = np.where(lam > 0, lam, np.nan)
+    if keep is not None:
+        X = c + lam[..., None] * d
+        depth = np.where(keep(X), depth, np.nan)
+    n_cam = R @ np.array([0.0, 0.0, 1.0])
+    n_cam = -n_cam if n_cam[2] > 0 else n_cam
+    return DepthMap(
+        name=name,
+        depth_z_m=depth.astype(np.float32),
+        confidence=np.isfinite(depth).astype(np.float32),
+        normals_cam=np.broadcast_to(n_cam, (h, w, 3)).astype(np.float32),
+        K=K,
+        cam_from_world=pose,
+        units="m",
+        method=method,
+    )
+
+
+def poses(n=3):
+    return [look_at([0.3 * k - 0.3, -0.1 * k, 1.0], [0.0, 0.0, 0.0]) for k in range(n)]
+
+
+K_MVS = intrinsics(140.0, 140.0, 79.5, 59.5)  # 160 x 120
+K_DC = intrinsics(70.0, 70.0, 39.5, 29.5)  # 80 x 60, same field of view
+
+
+def outside_hole(X):
+    return ~((np.abs(X[..., 0]) < HOLE) & (np.abs(X[..., 1]) < HOLE))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    ps = poses()
+    mvs_maps = [
+        plane_map(P, K_MVS, 160, 120, keep=outside_hole, name=f"v{k}") for k, P in enumerate(ps)
+    ]
+    mvs = fuse.fuse_depth_maps(mvs_maps, [None] * 3, {"min_views": 2})
+    mvs.names = [f"v{k}" for k in range(3)]
+    dc_maps = [plane_map(P, K_DC, 80, 60, name=f"v{k}") for k, P in enumerate(ps)]
+    return ps, mvs_maps, mvs, dc_maps
+
+
+def test_depth_camera_fills_exactly_the_mvs_hole(scene):
+    _, mvs_maps, mvs, dc_maps = scene
+    red = np.zeros((60, 80, 3), np.uint8)
+    red[..., 0] = 200
+    cloud = FH.hybrid_fusion(mvs, mvs_maps, dc_maps, [red] * 3, [1, 1, 1], {}, None, [0, 1, 2])
+    n_mvs = len(mvs.points_xyz)
+    # the MVS cloud is kept as it is, first, with source 0
+    np.testing.assert_array_equal(cloud.points_xyz[:n_mvs], mvs.points_xyz)
+    assert (cloud.source[:n_mvs] == 0).all()
+    aux = cloud.points_xyz[n_mvs:]
+    assert (cloud.source[n_mvs:] == FH.SOURCE_DEPTH_CAMERA).all() and len(aux) > 150
+    # only inside the hole, on the plane, with the frames' colour and visibility
+    assert np.abs(aux[:, :2]).max() < HOLE, np.abs(aux[:, :2]).max()
+    assert np.abs(aux[:, 2]).max() < 1e-4
+    assert (cloud.colors[n_mvs:, 0] == 200).all()
+    off = cloud.vis_offsets
+    assert len(off) == len(cloud.points_xyz) + 1 and off[-1] == len(cloud.vis_views)
+    assert set(cloud.vis_views[off[n_mvs] :].tolist()) <= {0, 1, 2}
+    # and the whole hole is covered: every sample of the square is near a point
+    from scipy.spatial import cKDTree
+
+    g = np.linspace(-HOLE, HOLE, 31)
+    samples = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    samples = np.hstack([samples, np.zeros((len(samples), 1))])
+    d_all, _ = cKDTree(cloud.points_xyz).query(samples)
+    d_mvs, _ = cKDTree(mvs.points_xyz).query(samples)
+    assert d_all.max() < 0.025, d_all.max()  # the support radius: 1.5 voxels of 14 mm
+    assert d_mvs.max() > 0.1  # MVS alone leaves the hole
+
+
+def test_no_points_where_mvs_has_the_surface(scene):
+    _, mvs_maps, _, dc_maps = scene
+    full = [plane_map(dm.cam_from_world, K_MVS, 160, 120, name=dm.name) for dm in mvs_maps]
+    mvs_full = fuse.fuse_depth_maps(full, [None] * 3, {"min_views": 2})
+    cloud = FH.hybrid_fusion(mvs_full, full, dc_maps, [None] * 3, [1, 1, 1])
+    assert len(cloud.points_xyz) == len(mvs_full.points_xyz)
+    assert (cloud.source == 0).all()
+
+
+def test_points_in_front_of_the_mvs_surface_are_dropped(scene):
+    ps, _, _, _ = scene
+    # MVS sees the whole plane z = 0; the auxiliary frames see a patch 0.2 above it (in the
+    # free space the MVS cameras saw through): far from any MVS point, so only the
+    # visibility test can remove it
+    full = [plane_map(P, K_MVS, 160, 120, name=f"v{k}") for k, P in enumerate(ps)]
+    mvs_full = fuse.fuse_depth_maps(full, [None] * 3, {"min_views": 2})
+    patch = [
+        plane_map(P, K_DC, 80, 60, height=0.2, keep=lambda X: ~outside_hole(X), name=f"v{k}")
+        for k, P in enumerate(ps)
+    ]
+    kept = FH.hybrid_fusion(
+        mvs_full, full, patch, [None] * 3, [1, 1, 1], {"free_space_min_views": 99}
+    )
+    assert len(kept.points_xyz) > len(mvs_full.points_xyz) + 50  # without the test: added
+    assert (kept.source[len(mvs_full.points_xyz) :] == 1).all()
+    cloud = FH.hybrid_fusion(mvs_full, full, patch, [None] * 3, [1, 1, 1])
+    assert len(cloud.points_xyz) == len(mvs_full.points_xyz)
+    viol = FH.free_space_violations(np.array([[0.0, 0.0, 0.2], [0.0, 0.0, -0.1]]), full, 0.02)
+    assert viol.tolist() == [3, 0]  # in front of the plane in all three maps; behind: none
+
+
+def test_consistency_needs_two_auxiliary_maps(scene):
+    _, mvs_maps, mvs, dc_maps = scene
+    one = FH.hybrid_fusion(mvs, mvs_maps, dc_maps[:1], [None], [1])
+    assert len(one.points_xyz) == len(mvs.points_xyz)
+    alone = FH.hybrid_fusion(mvs, mvs_maps, dc_maps[:1], [None], [1], {"aux_min_views": 1})
+    assert len(alone.points_xyz) > len(mvs.points_xyz) + 50
+
+
+def test_stereo_maps_scaled_into_the_model_and_tagged(scene):
+    ps, mvs_maps, mvs, _ = scene
+    s_true = 3.7  # model units per metre
+    stereo = []
+    for k, P in enumerate(ps):
+        dm = plane_map(P, K_MVS, 160, 120, name=f"v{k}")
+        z_m = dm.depth_z_m / np.float32(s_true)
+        stereo.append(
+            StereoDepth(
+                name=f"v{k}",
+                disparity_px=np.where(np.isfinite(z_m), 1.0, np.nan).astype(np.float32),
+                depth_z_m=z_m,
+                confidence=np.ones((120, 160), np.float32),
+                K=K_MVS,
+                cam_from_world=np.full((3, 4), np.nan),
+                baseline_m=0.1,
+                filled=np.zeros((120, 160), bool),
+            )
+        )
+    s, spread, n = FH.estimate_stereo_scale(stereo, mvs_maps)
+    assert s == pytest.approx(s_true, rel=1e-5) and n == 3 and spread < 1e-6
+    model = SparseModel(
+        names=[f"v{k}" for k in range(3)],
+        width=[160] * 3,
+        height=[120] * 3,
+        registered=np.ones(3, bool),
+        K=np.stack([K_MVS] * 3),
+        cam_from_world=np.stack(ps),
+    )
+    m = FH.stereo_scale_task({}, stereo, model, mvs_maps).values
+    assert m["dense.stereo.scale_source"] == 2
+    assert m["dense.stereo.model_per_m"] == pytest.approx(s_true, rel=1e-5)
+    dc_scale = Metrics(values={"scale.model_to_m": 0.25})
+    m = FH.stereo_scale_task({}, stereo, model, mvs_maps, dc_scale).values
+    assert m["dense.stereo.scale_source"] == 1 and m["dense.stereo.model_per_m"] == 4.0
+    # into the model frame: on the plane again
+    aux = [FH.stereo_to_model(sd, P, s_true, 0.3, "model") for sd, P in zip(stereo, ps)]
+    full0 = plane_map(ps[0], K_MVS, 160, 120).depth_z_m
+    np.testing.assert_allclose(aux[0].depth_z_m, full0, rtol=1e-5)
+    cloud = FH.hybrid_fusion(mvs, mvs_maps, aux, [None] * 3, [2, 2, 2], {}, None, [0, 1, 2])
+    n_mvs = len(mvs.points_xyz)
+    assert len(cloud.points_xyz) > n_mvs + 150
+    assert (cloud.source[n_mvs:] == FH.SOURCE_STEREO).all()
+    assert np.abs(cloud.points_xyz[n_mvs:, 2]).max() < 1e-4
+    shares = FH.source_shares(cloud)
+    assert shares["dense.source.stereo_points"] == len(cloud.points_xyz) - n_mvs
+    assert shares["dense.source.mvs"] + shares["dense.source.stereo"] == pytest.approx(1.0)
+    # a low-confidence stereo pixel is not used
+    low = FH.stereo_to_model(stereo[0], ps[0], s_true, 2.0, "model")
+    assert not np.isfinite(low.depth_z_m).any()
+    with pytest.raises(InputError, match="cannot scale the stereo depths"):
+        FH.estimate_stereo_scale(stereo, [])
+
+
+def test_ply_has_the_source_property(tmp_path):
+    cloud = PointCloud(
+        points_xyz=np.array([[0, 0, 0], [1, 2, 3]], np.float32),
+        normals=np.array([[0, 0, 1], [0, 1, 0]], np.float32),
+        colors=np.array([[255, 0, 0], [0, 0, 255]], np.uint8),
+        source=np.array([0, 2], np.int8),
+    )
+    FH.write_cloud_ply_with_source(cloud, tmp_path / "dense.ply")
+    raw = (tmp_path / "dense.ply").read_bytes()
+    head, body = raw.split(b"end_header\n", 1)
+    assert b"element vertex 2" in head and b"property uchar source" in head
+    dt = [(c, "<f4") for c in ("x", "y", "z", "nx", "ny", "nz")]
+    dt += [(c, "u1") for c in ("red", "green", "blue", "source")]
+    data = np.frombuffer(body, dtype=dt)
+    assert data["source"].tolist() == [0, 2] and data["z"].tolist() == [0.0, 3.0]
+    assert data["blue"].tolist() == [0, 255]
+
+
+class _G:
+    def __init__(self, config):
+        self.config = config
+
+    def stage(self, name):  # pragma: no cover - the planner must fail before any stage
+        raise AssertionError(f"stage {name} planned")
+
+
+def test_planner_needs_an_auxiliary_source():
+    from pipeline.graph import PlanError
+
+    with pytest.raises(PlanError, match="neither is in use: add depth_camera=default"):
+        FH.plan_hybrid({}, _G({"fuse": {"impl": "tasks.fuse_hybrid:plan_hybrid"}}))
+    on = {"depth_camera": {"impl": "tasks.depth_camera:plan_depth_camera"}}
+    with pytest.raises(PlanError, match="neither is in use"):
+        FH.plan_hybrid({"use_depth_camera": "false"}, _G(on))
+    with pytest.raises(PlanError, match="use_stereo=true but no stereo stage.*stereo=sgbm"):
+        FH.plan_hybrid({"use_stereo": True}, _G(on))
+    with pytest.raises(InputError, match="use_stereo='maybe'"):
+        FH.plan_hybrid({"use_stereo": "maybe"}, _G(on))
+
+
+def _stereo_of(dm: DepthMap, model_per_m: float = 1.0) -> StereoDepth:
+    h, w = dm.depth_z_m.shape
+    return StereoDepth(
+        name=dm.name,
+        disparity_px=np.ones((h, w), np.float32),
+        depth_z_m=dm.depth_z_m / np.float32(model_per_m),
+        confidence=np.ones((h, w), np.float32),
+        K=dm.K,
+        cam_from_world=np.full((3, 4), np.nan),
+        baseline_m=0.1,
+        filled=np.zeros((h, w), bool),
+    )
+
+
+def test_stereo_stride_keeps_the_geometry_and_depth_camera_comes_first(scene):
+    ps, mvs_maps, mvs, dc_maps = scene
+    full = plane_map(ps[1], K_MVS, 160, 120, name="v1")
+    half = FH.stereo_to_model(_stereo_of(full), ps[1], 1.0, 0.0, "m", stride=2)
+    assert half.depth_z_m.shape == (60, 80)
+    np.testing.assert_allclose(half.depth_z_m, full.depth_z_m[::2, ::2])
+    pts = fuse.backproject_map(half.depth_z_m, half.K, half.cam_from_world)
+    assert np.nanmax(np.abs(pts[..., 2])) < 1e-5  # still on the plane z = 0
+    stereo = [
+        FH.stereo_to_model(_stereo_of(plane_map(P, K_MVS, 160, 120)), P, 1.0, 0.0, "m", 2)
+        for P in ps
+    ]
+    maps, src = dc_maps + stereo, [1, 1, 1, 2, 2, 2]
+    both = FH.hybrid_fusion(mvs, mvs_maps, maps, [None] * 6, src, {}, None, [0, 1, 2] * 2)
+    n_mvs = len(mvs.points_xyz)
+    assert len(both.points_xyz) > n_mvs + 150
+    assert (both.source[n_mvs:] == FH.SOURCE_DEPTH_CAMERA).all()  # all voxels have a frame
+    only_st = FH.hybrid_fusion(mvs, mvs_maps, stereo, [None] * 3, [2, 2, 2])
+    assert (only_st.source[n_mvs:] == FH.SOURCE_STEREO).all() and len(only_st.source) > n_mvs
+    # stereo 1.5 % behind the depth camera (no agreement, separate voxels, but within the
+    # support radius of its points): without the priority both fill the hole
+    behind = [
+        FH.stereo_to_model(_stereo_of(plane_map(P, K_MVS, 160, 120)), P, 1.0, 0.0, "m", 2)
+        for P in ps
+    ]
+    for dm in behind:
+        dm.depth_z_m = dm.depth_z_m * np.float32(1.015)
+    plain = FH.hybrid_fusion(
+        mvs, mvs_maps, dc_maps + behind, [None] * 6, src, {"prefer_depth_camera": False}
+    )
+    st = plain.points_xyz[plain.source == FH.SOURCE_STEREO]
+    assert len(st) > 100 and np.abs(st[:, :2]).max() < HOLE + 0.02
+    mixed = FH.hybrid_fusion(mvs, mvs_maps, dc_maps + behind, [None] * 6, src)
+    assert (mixed.source == FH.SOURCE_STEREO).sum() < 0.1 * len(st)
+    assert (mixed.source == FH.SOURCE_DEPTH_CAMERA).sum() > 150
+
+
+# ------------------------------------------------------------------------------------------
+# End to end (slow): the acceptance numbers of the issue on the built-in scene
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_indoor_hybrid_fills_the_textureless_block(tmp_path_factory):
+    from tests.conftest import cli, metrics
+
+    cache = tmp_path_factory.getbasetemp() / "dense_cache"  # shared with test_fuse's runs
+    run_dir = tmp_path_factory.mktemp("indoor_hybrid")
+    cli("+experiment=indoor_hybrid", f"hydra.run.dir={run_dir}", f"cache.root={cache}")
+    m = metrics(run_dir)
+    print(
+        f"\nindoor_hybrid: block completeness {m['dense.block.completeness']:.3f} "
+        f"(MVS alone {m['dense.mvs_only.block.completeness']:.3f}), textured accuracy "
+        f"{1000 * m['dense.textured.accuracy_median_m']:.3f} mm (MVS alone "
+        f"{1000 * m['dense.mvs_only.textured.accuracy_median_m']:.3f} mm), "
+        f"depth-camera share {m['dense.source.depth_camera']:.3f}"
+    )
+    assert m["dense.block.completeness"] >= 0.9
+    assert m["dense.mvs_only.block.completeness"] < 0.7  # what the depth camera adds
+    tex, tex_mvs = (
+        m["dense.textured.accuracy_median_m"],
+        m["dense.mvs_only.textured.accuracy_median_m"],
+    )
+    assert tex <= 1.1 * tex_mvs
+    assert m["dense.textured.fscore"] >= m["dense.mvs_only.textured.fscore"]
+    assert 0 < m["dense.source.depth_camera"] < 0.2 and m["dense.source.stereo"] == 0
+    header = (run_dir / "dense.ply").read_bytes()[:600]
+    assert b"property uchar source" in header
