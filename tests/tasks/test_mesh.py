@@ -1,0 +1,402 @@
+"""Tests of tasks.mesh: Poisson, trimming, Delaunay, ball pivoting, cleaning, errors; e2e (slow)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tasks import mesh as M
+from tasks.artifacts import DepthMap, InputError, PointCloud, SparseModel, TriangleMesh
+from tasks.geometry import camera_center, intrinsics, look_at
+
+CAMS = np.array([[3, 0, 0], [-3, 0, 0], [0, 3, 0], [0, -3, 0], [0, 0, 3], [0, 0, -3]], np.float64)
+
+
+def fibonacci_sphere(n: int, radius: float, centre=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """(n, 3) nearly uniform points on a sphere (unit directions times radius, plus centre)."""
+    k = np.arange(n) + 0.5
+    z = 1 - 2 * k / n
+    phi = np.pi * (1 + 5**0.5) * k
+    r = np.sqrt(1 - z * z)
+    d = np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+    return d * radius + np.asarray(centre)
+
+
+def sphere_cloud(n=12000, radius=0.5, keep=None, seed=0) -> PointCloud:
+    """A sphere cloud with normals of random sign and, per point, the CAMS views facing it."""
+    rng = np.random.default_rng(seed)
+    P = fibonacci_sphere(n, radius)
+    if keep is not None:
+        P = P[keep(P)]
+    d = P / np.linalg.norm(P, axis=1, keepdims=True)
+    sign = np.where(rng.random(len(P)) < 0.5, 1.0, -1.0)
+    vis = [np.flatnonzero((CAMS / 3.0) @ di > 0.3) for di in d]
+    off = np.concatenate([[0], np.cumsum([len(v) for v in vis])]).astype(np.int64)
+    colors = np.clip(128 + 100 * d, 0, 255).astype(np.uint8)
+    return PointCloud(
+        points_xyz=P.astype(np.float32),
+        normals=(d * sign[:, None]).astype(np.float32),
+        colors=colors,
+        vis_offsets=off,
+        vis_views=np.concatenate(vis).astype(np.int32),
+        units="m",
+    )
+
+
+def camera_model() -> SparseModel:
+    """CAMS as a SparseModel looking at the origin (for normal orientation)."""
+    K = intrinsics(300.0, 300.0, 159.5, 119.5)
+    poses = [look_at(c, [0, 0, 0], up=(0, 1, 0) if abs(c[2]) > 0 else (0, 0, 1)) for c in CAMS]
+    n = len(CAMS)
+    return SparseModel(
+        names=[f"c{i}" for i in range(n)],
+        width=[320] * n,
+        height=[240] * n,
+        registered=np.ones(n, bool),
+        K=np.stack([K] * n),
+        dist=np.zeros((n, 4)),
+        cam_from_world=np.stack(poses),
+    )
+
+
+# ------------------------------------------------------------------------------ Poisson
+
+
+def test_poisson_of_a_sphere_is_watertight_with_its_area_and_volume():
+    r = 0.5
+    cloud = sphere_cloud(radius=r)
+    mesh = M.poisson_mesh(cloud, {"depth": 7}, camera_model())
+    assert isinstance(mesh, TriangleMesh) and mesh.method == "poisson" and mesh.units == "m"
+    topo = M.topology(mesh.faces, len(mesh.vertices))
+    assert topo["watertight"] and topo["components"] == 1
+    area = M.surface_area(mesh.vertices, mesh.faces)
+    volume = M.signed_volume(mesh.vertices, mesh.faces)  # > 0: faces wound outwards
+    assert abs(area / (4 * np.pi * r * r) - 1) < 0.02
+    assert abs(volume / (4 / 3 * np.pi * r**3) - 1) < 0.02
+    radii = np.linalg.norm(mesh.vertices, axis=1)
+    assert np.abs(radii - r).max() < 0.01
+    # outward vertex normals, colours from the nearest points (x > 0 is redder)
+    assert np.all(np.einsum("ij,ij->i", mesh.vertex_normals, mesh.vertices) > 0)
+    right = mesh.vertices[:, 0] > 0.3
+    assert mesh.vertex_colors[right, 0].mean() > mesh.vertex_colors[~right, 0].mean() + 40
+    assert mesh.vertex_colors.dtype == np.uint8 and mesh.faces.dtype == np.int32
+    assert M.mesh_seconds(mesh) > 0
+
+
+def test_orientation_by_visibility_makes_normals_face_the_cameras():
+    cloud = sphere_cloud(3000)
+    centres = CAMS
+    N, flipped = M.orient_normals(
+        cloud.points_xyz, cloud.normals, centres, cloud.vis_offsets, cloud.vis_views
+    )
+    assert 1000 < flipped < 2000  # about half had the wrong sign
+    assert np.all(np.einsum("ij,ij->i", N, cloud.points_xyz) > 0)
+    # without visibility lists: the cameras the points project into
+    model = camera_model()
+    cams = [(model.K[i], model.cam_from_world[i], 320, 240) for i in range(len(CAMS))]
+    N2, _ = M.orient_normals(cloud.points_xyz, cloud.normals, cameras=cams)
+    assert np.mean(np.einsum("ij,ij->i", N2, cloud.points_xyz) > 0) > 0.99
+
+
+def test_trimming_removes_surface_far_from_a_half_sphere():
+    r = 0.5
+    cloud = sphere_cloud(16000, r, keep=lambda P: P[:, 2] > 0)
+    model = camera_model()
+    untrimmed = M.poisson_mesh(
+        cloud,
+        {"depth": 7, "max_dist_spacing": 0, "density_quantile": 0, "close_holes_max_edges": 0},
+        model,
+    )
+    # Poisson closes the open half sphere with invented surface below z = 0
+    assert (untrimmed.vertices[:, 2] < -0.1).sum() > 100
+    by_distance = M.poisson_mesh(
+        cloud, {"depth": 7, "max_dist_spacing": 3, "close_holes_max_edges": 0}, model
+    )
+    spacing = M.median_spacing(cloud.points_xyz)
+    assert by_distance.vertices[:, 2].min() > -3 * spacing  # nothing beyond the trim distance
+    assert M.topology(by_distance.faces)["boundary_edges"] > 0  # open where the data ends
+    area = M.surface_area(by_distance.vertices, by_distance.faces)
+    assert abs(area / (2 * np.pi * r * r) - 1) < 0.08
+    by_density = M.poisson_mesh(
+        cloud,
+        {"depth": 7, "max_dist_spacing": 0, "density_quantile": 0.3, "close_holes_max_edges": 0},
+        model,
+    )
+    assert (by_density.vertices[:, 2] < -0.1).sum() < 0.2 * (untrimmed.vertices[:, 2] < -0.1).sum()
+
+
+def test_roi_crop_keeps_the_mesh_inside_the_region_of_interest():
+    cloud = sphere_cloud(8000)
+    identity = np.hstack([np.eye(3), np.zeros((3, 1))])
+    roi = (identity, np.array([-1, -1, -1.0]), np.array([1, 1, 0.2]))
+    mesh = M.poisson_mesh(cloud, {"depth": 6, "roi_margin": 0.0}, camera_model(), roi)
+    assert mesh.vertices[:, 2].max() <= 0.2 + 1e-9
+    assert mesh.vertices[:, 2].min() < -0.45
+
+
+def test_missing_normals_are_estimated_and_oriented():
+    cloud = sphere_cloud(8000)
+    cloud.normals = np.zeros((0, 3), np.float32)
+    mesh = M.poisson_mesh(cloud, {"depth": 6}, camera_model())
+    assert any("normals estimated" in n for n in mesh.notes)
+    assert M.signed_volume(mesh.vertices, mesh.faces) > 0.9 * 4 / 3 * np.pi * 0.5**3
+
+
+# ------------------------------------------------------------------------------ Delaunay
+
+W, H = 160, 120
+K = intrinsics(140.0, 140.0, 79.5, 59.5)
+
+
+def plane_map(pose: np.ndarray, name: str) -> DepthMap:
+    """Depth map of the world plane z = 0 (only where 0 <= x, y ... any)."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+    R = pose[:, :3]
+    c = camera_center(pose)
+    d = rays @ R
+    lam = -c[2] / d[..., 2]
+    depth = np.where(lam > 0, lam, np.nan).astype(np.float32)
+    return DepthMap(
+        name=name,
+        depth_z_m=depth,
+        confidence=np.ones((H, W), np.float32),
+        K=K,
+        cam_from_world=pose,
+        units="m",
+    )
+
+
+def test_delaunay_of_two_depth_maps_of_a_plane_reproduces_the_plane_once():
+    poses = [look_at([-0.15, 0.0, 1.0], [0, 0, 0]), look_at([0.15, 0.05, 1.0], [0, 0, 0])]
+    maps = [plane_map(P, f"v{k}") for k, P in enumerate(poses)]
+    colours = [(np.full((H, W, 3), 60 + 100 * k, np.uint8), K, P) for k, P in enumerate(poses)]
+    half = 0.25  # both views see all of this square
+    roi = (np.hstack([np.eye(3), np.zeros((3, 1))]), np.array([-half, -half, -1.0]))
+    roi = (*roi, np.array([half, half, 1.0]))
+    mesh = M.delaunay_mesh(maps, colours, {"stride_px": 2, "roi_margin": 0.0}, roi)
+    assert mesh.method == "delaunay" and len(mesh.faces) > 500
+    assert np.abs(mesh.vertices[:, 2]).max() < 1e-6  # on the plane
+    n = M.face_normals(mesh.vertices, mesh.faces)
+    assert np.all(n[:, 2] > 0)  # wound towards the cameras (above the plane)
+    area = M.surface_area(mesh.vertices, mesh.faces)
+    # one layer, not two: the overlap is owned by one view (gaps at the crop and seam only)
+    assert 0.85 * (2 * half) ** 2 < area < 1.02 * (2 * half) ** 2
+    # both views contribute, and their colours come from their images
+    assert set(np.unique(mesh.vertex_colors[:, 0])) == {60, 160}
+
+
+def test_delaunay_drops_triangles_across_depth_discontinuities():
+    pose = look_at([0.0, 0.0, 1.0], [0, 0, 0], up=(0, 1, 0))
+    dm = plane_map(pose, "v0")
+    depth = dm.depth_z_m.copy()
+    depth[:, W // 2 :] *= 0.7  # a step: the right half is nearer
+    dm.depth_z_m = depth
+    tv = M.view_triangles(dm, {**M.DELAUNAY_PARAMS, "stride_px": 2})
+    z = (tv["vertices"] @ pose[:, :3].T + pose[:, 3])[:, 2]
+    zt = z[tv["faces"]]
+    assert len(tv["faces"]) > 1000
+    assert np.all((zt.max(1) - zt.min(1)) / zt.mean(1) < 0.03)
+
+
+def test_delaunay_without_depth_is_a_clear_error():
+    dm = plane_map(look_at([0.0, 0.0, 1.0], [0, 0, 0], up=(0, 1, 0)), "v0")
+    dm.depth_z_m = np.full((H, W), np.nan, np.float32)
+    with pytest.raises(InputError, match="empty"):
+        M.delaunay_mesh([dm])
+    with pytest.raises(InputError, match="no depth maps"):
+        M.delaunay_mesh([])
+
+
+# ------------------------------------------------------------------------------ BPA
+
+
+def test_ball_pivoting_meshes_a_sphere_outwards():
+    r = 0.5
+    cloud = sphere_cloud(6000, r)
+    mesh = M.bpa_mesh(cloud, {"radii": [1.5, 3.0]}, camera_model())
+    assert mesh.method == "bpa" and len(mesh.faces) > 0.8 * 2 * 6000
+    assert np.abs(np.linalg.norm(mesh.vertices, axis=1) - r).max() < 1e-3  # input points
+    area = M.surface_area(mesh.vertices, mesh.faces)
+    assert 0.9 < area / (4 * np.pi * r * r) < 1.01
+    assert M.signed_volume(mesh.vertices, mesh.faces) > 0.85 * 4 / 3 * np.pi * r**3
+
+
+# ------------------------------------------------------------------------------ cleaning
+
+
+def _sphere_mesh(radius=1.0, resolution=30, centre=(0, 0, 0)):
+    from tasks._o3d import import_open3d
+
+    o3d = import_open3d()
+    s = o3d.geometry.TriangleMesh.create_sphere(radius, resolution)
+    return np.asarray(s.vertices) + np.asarray(centre), np.asarray(s.triangles, np.int64)
+
+
+def test_cleaning_removes_a_floating_component_and_a_duplicate_face():
+    V, F = _sphere_mesh()
+    # a small floating triangle pair far away, and one face repeated
+    Vs = np.array([[5, 5, 5], [5.01, 5, 5], [5, 5.01, 5], [5.01, 5.01, 5]])
+    Fs = np.array([[0, 1, 2], [1, 3, 2]]) + len(V)
+    V2 = np.vstack([V, Vs])
+    F2 = np.vstack([F, Fs, F[:1]])
+    C2 = np.full((len(V2), 3), 200, np.uint8)
+    params = {k: M.CLEAN_PARAMS[k] for k in M.CLEAN_KEYS}
+    Vc, Fc, Cc, notes = M.clean_mesh(V2, F2, C2, params)
+    assert len(Fc) == len(F) and len(Vc) == len(V)
+    assert np.linalg.norm(Vc, axis=1).max() < 1.0 + 1e-9
+    assert Cc is not None and Cc.shape == (len(Vc), 3) and np.all(Cc == 200)
+    assert any("duplicate faces" in n for n in notes) and any("components" in n for n in notes)
+    assert M.topology(Fc, len(Vc))["watertight"]
+
+
+def test_cleaning_closes_small_holes_and_decimates_to_a_budget():
+    V, F = _sphere_mesh()
+    F_holed = F[3:]  # a small hole at the pole
+    params = {**{k: M.CLEAN_PARAMS[k] for k in M.CLEAN_KEYS}, "target_faces": 400}
+    assert M.topology(F_holed)["boundary_edges"] > 0
+    Vc, Fc, _, _ = M.clean_mesh(V, F_holed, None, params)
+    assert len(Fc) <= 400
+    Fo, _ = M.orient_outwards(Vc, Fc)
+    assert M.topology(Fo, len(Vc))["watertight"]
+    assert M.signed_volume(Vc, Fo) > 0.9 * 4 / 3 * np.pi
+
+
+def test_coherent_orientation_repairs_random_flips():
+    V, F = _sphere_mesh(1.0, 20)
+    F2, F3 = F.copy(), F.copy()
+    rng = np.random.default_rng(0)
+    flip = rng.random(len(F)) < 0.4
+    F2[flip] = F2[flip][:, [0, 2, 1]]
+    assert M.topology(F2)["inconsistent_edges"] > 100
+    F3[:] = F[:, [0, 2, 1]]  # all inward
+    for bad in (F2, F3):
+        Fo, _ = M.orient_outwards(V, bad)
+        assert M.topology(Fo)["watertight"] and M.signed_volume(V, Fo) > 0
+        assert not M.inconsistent_faces(Fo, len(V)).any()
+    # a Moebius strip: no winding is consistent everywhere; the faces at the clash are found
+    n = 12
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ring = [
+        (
+            np.cos(a) * (1 + w * np.cos(a / 2)),
+            np.sin(a) * (1 + w * np.cos(a / 2)),
+            w * np.sin(a / 2),
+        )
+        for a in t
+        for w in (-0.3, 0.3)
+    ]
+    Vm = np.array(ring)
+    Fm = []
+    for k in range(n):
+        a0, a1 = 2 * k, 2 * k + 1
+        b0, b1 = (2 * (k + 1), 2 * (k + 1) + 1) if k < n - 1 else (1, 0)  # the half twist
+        Fm += [[a0, b0, a1], [a1, b0, b1]]
+    Fo, _ = M.orient_coherently(np.array(Fm), len(Vm))
+    assert M.topology(Fo, len(Vm))["inconsistent_edges"] >= 1  # non-orientable
+    assert 1 <= M.inconsistent_faces(Fo, len(Vm)).sum() <= 4
+
+
+def test_pymeshlab_check_passes_here_and_fails_clearly_without_opengl(monkeypatch):
+    assert M.check_pymeshlab() is not None
+    import ctypes
+
+    real = ctypes.CDLL
+
+    def fake(name, *a, **k):
+        if "OpenGL" in str(name):
+            raise OSError(f"{name}: cannot open shared object file")
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(ctypes, "CDLL", fake)
+    with pytest.raises(InputError, match="libopengl0"):
+        M.check_pymeshlab()
+
+
+# ------------------------------------------------------------------------------ errors
+
+
+def test_empty_cloud_is_a_clear_error():
+    empty = PointCloud()
+    for fn in (M.poisson_mesh, M.bpa_mesh):
+        with pytest.raises(InputError, match="empty"):
+            fn(empty)
+    few = PointCloud(points_xyz=np.zeros((5, 3), np.float32))
+    with pytest.raises(InputError, match="at least"):
+        M.poisson_mesh(few)
+
+
+def test_unknown_and_bad_params_are_clear_errors():
+    cloud = sphere_cloud(2000)
+    with pytest.raises(ValueError, match="unknown"):
+        M.poisson_mesh(cloud, {"depht": 8})
+    with pytest.raises(InputError, match="mesh.depth"):
+        M.poisson_mesh(cloud, {"depth": 30})
+    with pytest.raises(InputError, match="orient_normals"):
+        M.poisson_mesh(cloud, {"orient_normals": "sideways"})
+
+
+# ------------------------------------------------------------------------------ outputs
+
+
+def test_metrics_of_a_closed_mesh_without_ground_truth():
+    V, F = _sphere_mesh(0.5, 20)
+    mesh = TriangleMesh(vertices=V, faces=F.astype(np.int32), units="m", notes=["built in 1.5 s"])
+    m = M.mesh_metrics(mesh)
+    assert m["mesh.faces"] == len(F) and m["mesh.vertices"] == len(V)
+    assert m["mesh.watertight"] == 1 and m["mesh.components"] == 1
+    assert m["mesh.seconds"] == 1.5
+    assert abs(m["mesh.area_m2"] / (4 * np.pi * 0.25) - 1) < 0.02
+
+
+def test_render_shows_the_mesh_with_its_colours():
+    V, F = _sphere_mesh(0.5, 20)
+    C = np.tile(np.array([[200, 50, 50]], np.uint8), (len(V), 1))
+    pose = look_at([0, -3, 0], [0, 0, 0])
+    Kr = intrinsics(200.0, 200.0, 79.5, 59.5)
+    img = M.render_mesh(V, F, C, Kr, pose, 160, 120)
+    assert img.shape == (120, 160, 3)
+    centre = img[60, 80].astype(int)
+    assert centre[0] > 150 and centre[1] < 60  # lit red at the centre (facing the light)
+    assert tuple(img[0, 0]) == (40, 40, 40)  # background
+    assert img[60, 80, 0] > img[60, 80 + 30, 0]  # darker towards the limb (Lambert)
+
+
+def test_mesh_ply_round_trip(tmp_path):
+    from tasks._o3d import import_open3d
+
+    V, F = _sphere_mesh(0.5, 10)
+    mesh = TriangleMesh(
+        vertices=V,
+        faces=F.astype(np.int32),
+        vertex_normals=M.vertex_normals(V, F),
+        vertex_colors=np.full((len(V), 3), 7, np.uint8),
+        units="m",
+        method="poisson",
+    )
+    out = M.export_mesh(mesh, tmp_path)
+    assert out == {"mesh": "mesh.ply"}
+    o3d = import_open3d()
+    back = o3d.io.read_triangle_mesh(str(tmp_path / "mesh.ply"))
+    assert np.allclose(np.asarray(back.vertices), V, atol=1e-6)
+    assert np.array_equal(np.asarray(back.triangles), F)
+    assert np.allclose(np.asarray(back.vertex_colors), 7 / 255)
+
+
+# ------------------------------------------------------------------------------ end to end
+
+
+@pytest.mark.slow
+def test_indoor_poisson_mesh_and_a_mesh_only_rerun(tmp_path):
+    from tests.conftest import cli, manifest, metrics
+
+    args = ["+experiment=indoor", "mesh=poisson", "mesh.depth=8"]
+    first = tmp_path / "a"
+    cli(*args, f"hydra.run.dir={first}")
+    m = metrics(first)
+    assert m["mesh.faces"] > 50000 and m["mesh.fscore"] > 0.85
+    assert (first / "mesh.ply").is_file() and len(list((first / "mesh_views").glob("*.png"))) == 3
+    second = tmp_path / "b"
+    cli(*args, "mesh.max_dist_spacing=5", f"hydra.run.dir={second}")
+    computed = {t["name"] for t in manifest(second)["tasks"] if t["status"] == "computed"}
+    assert computed == {"mesh.poisson", "mesh.metrics", "mesh.views"}
