@@ -1,0 +1,11 @@
+# Objects on the scene mesh: dominant planes by RANSAC (support: table, floor; bounding: walls),
+# the rest split into connected parts; each object's surface cut above its support plane,
+# its base closed down to the plane, then dimensions (length, width, height in the object's
+# own frame, plus axis-aligned extents), area and volume (closed meshes only), with units
+# (metres when the scale is known) and uncertainty; measurements.json, measure/objects.png.
+#   python -m pipeline +experiment=indoor_hybrid mesh=poisson measure=default
+# Without a metric scale: measure.known_distance='{a: [0,0,0], b: [1,0,0], metres: 0.5}' or
+#   measure.known_object='{name_or_index: 0, dimension: length, metres: 0.30}'
+# Every value and its meaning: DEFAULT_PARAMS in tasks/measure.py, e.g.
+#   measure.base=vertical, measure.plane_dist_rel=0.003, measure.max_planes=0 (no planes)
+defaults: [default_schema, _self_]
