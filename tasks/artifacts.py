@@ -125,6 +125,9 @@ class ViewSelection(Artifact):
 
     names: list  # [N]
     used: np.ndarray = _empty(0, dtype=bool)  # (N,) the run's subset (views.subset)
+    # (N,) views kept out of every dense stage and texturing for evaluation (views.holdout);
+    # registered by SfM, never in ``used`` nor in ``sources``.  Empty (0,): none.
+    held_out: np.ndarray = _empty(0, dtype=bool)
     sources: np.ndarray = _empty(0, 0, dtype=np.int32)  # (N, k)
     scores: np.ndarray = _empty(0, 0)  # (N, k)
     depth_min_m: np.ndarray = _empty(0)  # (N,)
@@ -184,3 +187,36 @@ class TriangleMesh(Artifact):
     units: str = "model"  # "m" when the reconstruction is metric
     method: str = ""  # e.g. "poisson", "delaunay", "bpa"
     notes: list = field(default_factory=list)  # human-readable remarks (cleaning, trimming)
+
+
+@dataclass
+class TexturedMesh(Artifact):
+    """A textured triangle mesh (``texture``), in the SfM model frame like :class:`TriangleMesh`.
+
+    ``mode == "atlas"`` (``texture=mrf``): every face corner has a position in the texture
+    atlas ``atlas``, ``corner_px[f, k] = (x, y)`` in atlas pixels with our pixel convention
+    (:mod:`tasks.geometry`: centre of the top-left pixel at (0, 0), x right, y down); exports
+    convert to OBJ / glTF texture coordinates.  ``mode == "vertex"`` (``texture=vertex``): one
+    colour per vertex in ``vertex_colors``; ``atlas`` and ``corner_px`` are empty.
+    ``face_view[f]``: index into ``names`` of the view face f takes its texture from, -1 where
+    no view sees it (it then shows ``empty_color``); ``face_patch[f]``: its atlas patch (a
+    connected set of faces with one view), -1 for those faces.
+    """
+
+    vertices: np.ndarray = _empty(0, 3)  # (V, 3) float64, model frame
+    faces: np.ndarray = _empty(0, 3, dtype=np.int32)  # (F, 3) vertex indices, CCW outward
+    mode: str = "atlas"  # "atlas" | "vertex"
+    atlas: np.ndarray = _empty(0, 0, 3, dtype=np.uint8)  # (H, W, 3) sRGB texture image
+    corner_px: np.ndarray = _empty(0, 3, 2, dtype=np.float32)  # (F, 3, 2) atlas pixel x, y
+    vertex_colors: np.ndarray = _empty(0, 3, dtype=np.uint8)  # (V, 3) sRGB ("vertex" mode)
+    face_view: np.ndarray = _empty(0, dtype=np.int32)  # (F,) index into names, -1: unseen
+    face_patch: np.ndarray = _empty(0, dtype=np.int32)  # (F,) atlas patch, -1: unseen
+    # (F,) True where the face's colour comes from the views (False: empty_color); in vertex
+    # mode: all three of its vertices were seen
+    face_seen: np.ndarray = _empty(0, dtype=bool)
+    names: list = field(default_factory=list)  # view names face_view refers to
+    empty_color: list = field(default_factory=lambda: [128, 128, 128])  # sRGB of unseen faces
+    units: str = "model"  # "m" when the reconstruction is metric
+    method: str = ""  # e.g. "mrf", "vertex"
+    stats: dict = field(default_factory=dict)  # texture.* metrics (seam edges, unseen faces, s)
+    notes: list = field(default_factory=list)  # human-readable remarks (skipped views)

@@ -10,7 +10,10 @@ Writes
     * one :class:`~tasks.artifacts.ViewSelection` (task ``views.select``): the run's subset of
       views (``views.subset``), for every used reference view its source views ranked best
       first with their global scores, its z-depth range (model units) and the region of
-      interest mapped into the model frame.
+      interest mapped into the model frame; and the views held out for evaluation
+      (``views.holdout``, ``held_out``): registered by SfM, but in no subset and no source list,
+      so that densify, fuse, mesh and texture never see them (``evaluate=heldout`` renders the
+      textured mesh at their poses).
 
 Everything here is hand-written numpy (no library does it):
 
@@ -54,6 +57,11 @@ DEFAULT_PARAMS: dict = {
     # views (in dataset order); a list of view names: exactly those.  Sources are chosen within
     # the subset.
     "subset": None,
+    # Views kept out for evaluation (evaluate=heldout): registered by SfM but never used by the
+    # dense stages nor by texturing (not in the subset, never a source view).  0 or None: none;
+    # an int k: k views evenly spread over the registered views; a list of view names.
+    # (None rather than 0 by default so that the schema accepts a list.)
+    "holdout": None,
     "num_sources": 4,  # source views per reference view (fewer where fewer qualify)
     "alpha_max_deg": 10.0,  # w_N = min((alpha / alpha_max)^2, 1), triangulation angle
     "min_shared_points": 10,  # a candidate must share at least this many SfM points
@@ -118,6 +126,73 @@ def resolve_subset(subset, names: Sequence[str], registered: np.ndarray) -> np.n
             used[i] = True
         return used
     raise InputError(f"views.subset={subset!r}: use 'all', a count or a list of view names")
+
+
+def resolve_holdout(holdout, names: Sequence[str], registered: np.ndarray) -> np.ndarray:
+    """(N,) bool: the registered views of ``names`` that ``holdout`` keeps out.
+
+    ``holdout``: 0 / None / "none" / [] (none), an int k (k views evenly spread over the
+    registered views in dataset order, the first one half a step in) or a list of names.
+    At least 2 registered views must remain.  Raises InputError for unknown names, a negative
+    count or one that leaves fewer than 2 views.
+    """
+    names = list(names)
+    registered = np.asarray(registered, bool)
+    reg_idx = np.flatnonzero(registered)
+    held = np.zeros(len(names), bool)
+    if holdout is None or (isinstance(holdout, str) and holdout.lower() in ("none", "")):
+        return held
+    if isinstance(holdout, str):  # a count given as text on a command line
+        try:
+            holdout = int(holdout)
+        except ValueError:
+            raise InputError(
+                f"views.holdout={holdout!r}: use 0 (none), a count or a list of view names"
+            ) from None
+    if isinstance(holdout, int | np.integer) and not isinstance(holdout, bool):
+        k = int(holdout)
+        if k < 0:
+            raise InputError(f"views.holdout={k}: the count must be >= 0")
+        if k == 0:
+            return held
+        if k > len(reg_idx) - 2:
+            raise InputError(
+                f"views.holdout={k}: {len(reg_idx)} views are registered; at least 2 must "
+                "remain for reconstruction"
+            )
+        # evenly spread, centred: positions (j + 1/2) n / k
+        pos = np.floor((np.arange(k) + 0.5) * len(reg_idx) / k).astype(int)
+        held[reg_idx[pos]] = True
+        return held
+    if isinstance(holdout, list | tuple):
+        index = {n: i for i, n in enumerate(names)}
+        unknown = [str(s) for s in holdout if str(s) not in index]
+        if unknown:
+            raise InputError(
+                f"views.holdout names {unknown} are not views of the model "
+                f"(e.g. {names[:3]}; {len(names)} views)"
+            )
+        for s in holdout:
+            i = index[str(s)]
+            if not registered[i]:
+                log.warning("views.holdout: %s is not registered by sfm; it cannot be held out", s)
+                continue
+            held[i] = True
+        if registered.sum() - held.sum() < 2:
+            raise InputError(
+                f"views.holdout={list(holdout)} leaves {int(registered.sum() - held.sum())} "
+                "registered view(s); at least 2 must remain"
+            )
+        return held
+    raise InputError(f"views.holdout={holdout!r}: use 0 (none), a count or a list of view names")
+
+
+def held_out_of(sel: ViewSelection) -> np.ndarray:
+    """(N,) bool held-out views of a selection (all False for one made before views.holdout)."""
+    held = np.asarray(getattr(sel, "held_out", np.zeros(0, bool)), bool)
+    if held.shape != (len(sel.names),):
+        return np.zeros(len(sel.names), bool)
+    return held
 
 
 def roi_transform(model: SparseModel, meta: DatasetMeta | None):
@@ -327,9 +402,23 @@ def select_views(
             f"views: {int(registered.sum())} of {len(names)} views are registered by sfm; "
             "dense reconstruction needs at least 2"
         )
-    used = resolve_subset(p["subset"], names, registered)
+    held = resolve_holdout(p["holdout"], names, registered)
+    subset = p["subset"]
+    if isinstance(subset, list | tuple) and held.any():
+        both = [str(s) for s in subset if str(s) in set(np.asarray(names)[held])]
+        if both:
+            log.warning(
+                "views: %s held out (views.holdout): not used although in views.subset", both
+            )
+            subset = [s for s in subset if str(s) not in both]
+    used = resolve_subset(subset, names, registered & ~held)
     if used.sum() < 2:
-        raise InputError(f"views.subset={p['subset']!r} leaves {int(used.sum())} view(s); need 2")
+        raise InputError(
+            f"views.subset={p['subset']!r} with views.holdout={p['holdout']!r} leaves "
+            f"{int(used.sum())} view(s); need 2"
+        )
+    if held.any():
+        log.info("views: held out for evaluation: %s", [names[i] for i in np.flatnonzero(held)])
     roi = roi_transform(model, meta)
     scores = pair_scores(model, used, p)
     sources, src_scores = rank_sources(scores, model, used, p)
@@ -340,6 +429,7 @@ def select_views(
     sel = ViewSelection(
         names=names,
         used=used,
+        held_out=held,
         sources=sources,
         scores=src_scores,
         depth_min_m=near,
@@ -390,11 +480,23 @@ def _select_task(params: dict, model: SparseModel, meta: DatasetMeta) -> ViewSel
     return select_views(model, params, meta)
 
 
+def resolve_holdout_is_none(holdout) -> bool:
+    """True when a ``views.holdout`` value holds nothing out (0, None, "none", [])."""
+    if holdout is None or (isinstance(holdout, list | tuple) and len(holdout) == 0):
+        return True
+    if isinstance(holdout, str):
+        return holdout.strip().lower() in ("", "none", "0")
+    return isinstance(holdout, int | np.integer) and not isinstance(holdout, bool) and holdout == 0
+
+
 def plan_views(cfg: dict, g) -> dict:
     """One ``views.select`` task over the SfM model."""
     sfm = g.stage("sfm")
     meta = g.stage("ingest")["meta"]
     params = {k: cfg[k] for k in DEFAULT_PARAMS if k in cfg}
+    if resolve_holdout_is_none(params.get("holdout")):
+        # no hold-out: the task's key stays what it was before views.holdout existed
+        params.pop("holdout", None)
     selection = g.task(
         _select_task,
         name="views.select",

@@ -180,3 +180,77 @@ def test_bad_inputs():
         views.select_views(ring_model(), {"num_source": 3})
     with pytest.raises(InputError, match="min must be < max"):
         views.select_views(ring_model(), {}, meta_of(ring_model(), (np.ones(3), np.zeros(3))))
+
+
+# ------------------------------------------------------------------------------------------
+# views.holdout
+# ------------------------------------------------------------------------------------------
+
+
+def test_holdout_counts_are_spread_and_lists_are_exact():
+    names = [f"v{k}" for k in range(12)]
+    reg = np.ones(12, bool)
+    for none in (None, 0, "0", "none", []):
+        assert not views.resolve_holdout(none, names, reg).any()
+    four = views.resolve_holdout(4, names, reg)
+    assert np.flatnonzero(four).tolist() == [1, 4, 7, 10]  # (j + 1/2) * 12 / 4
+    assert views.resolve_holdout("4", names, reg).sum() == 4
+    reg[4] = False  # spread over the registered views only
+    four = views.resolve_holdout(4, names, reg)
+    assert four.sum() == 4 and not four[4]
+    pick = views.resolve_holdout(["v2", "v4", "v9"], names, reg)
+    assert np.flatnonzero(pick).tolist() == [2, 9]  # v4 not registered
+    with pytest.raises(InputError, match="not views of the model"):
+        views.resolve_holdout(["v2", "nope"], names, reg)
+    with pytest.raises(InputError, match="at least 2 must"):
+        views.resolve_holdout(10, names, reg)
+    with pytest.raises(InputError, match=">= 0"):
+        views.resolve_holdout(-1, names, reg)
+    with pytest.raises(InputError, match="a count or a list"):
+        views.resolve_holdout("some", names, reg)
+
+
+def test_held_out_views_are_neither_used_nor_sources():
+    model = ring_model()
+    sel = views.select_views(model, {"holdout": 3})
+    held = views.held_out_of(sel)
+    assert held.sum() == 3 and np.flatnonzero(held).tolist() == [2, 6, 10]
+    assert not np.any(sel.used & held)
+    assert sel.used.sum() == 12 - 3
+    srcs = np.asarray(sel.sources)
+    assert not np.isin(srcs[srcs >= 0], np.flatnonzero(held)).any()
+    assert not np.any(sel.sources[held] >= 0)  # no depth maps for them either
+    # without a hold-out the selection is as before
+    base = views.select_views(model, {})
+    assert not views.held_out_of(base).any() and base.used.sum() == 12
+    # a list subset naming a held-out view: held out wins
+    sel = views.select_views(model, {"holdout": ["v02"], "subset": ["v01", "v02", "v03"]})
+    assert np.flatnonzero(sel.used).tolist() == [1, 3]
+    # a count subset is chosen among the views that are not held out
+    sel = views.select_views(model, {"holdout": 2, "subset": 5})
+    assert sel.used.sum() == 5 and not np.any(sel.used & views.held_out_of(sel))
+
+
+def test_held_out_of_an_old_selection_is_none():
+    from tasks.artifacts import ViewSelection
+
+    sel = ViewSelection(names=["a", "b"], used=np.ones(2, bool))  # made before views.holdout
+    assert views.held_out_of(sel).tolist() == [False, False]
+
+
+def test_no_holdout_keeps_the_task_key():
+    """views.select's key without a hold-out is the key it had before views.holdout existed."""
+    from pipeline.graph import GraphBuilder
+
+    def plan(holdout):
+        g = GraphBuilder(config={})
+        sfm = g.task(lambda params: None, name="sfm.map", version="1")
+        meta = g.task(lambda params: None, name="ingest.summary", version="1")
+        g._outputs = {"sfm": {"model": sfm}, "ingest": {"meta": meta}}
+        cfg = dict(views.DEFAULT_PARAMS, subset="all", holdout=holdout)
+        return views.plan_views(cfg, g)["selection"]
+
+    old = plan(None)
+    assert "holdout" not in old.params
+    assert plan(0).key == old.key and plan([]).key == old.key
+    assert plan(4).key != old.key and plan(4).params["holdout"] == 4

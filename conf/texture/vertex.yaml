@@ -1,0 +1,5 @@
+# Vertex colours: each vertex takes the weighted mean colour of the views that see it (the
+# simple option; exports textured/mesh.ply with vertex colours).
+# Every value and its meaning: DEFAULT_PARAMS in tasks/texture.py (VERTEX_KEYS), e.g.
+#   texture.max_view_angle_deg=60, texture.outlier_rejection=false
+defaults: [vertex_schema, _self_]
