@@ -3,14 +3,14 @@
 # Show the composed config without running: `python -m pipeline +experiment=indoor --cfg job`
 defaults:
   - base_config          # structured schema (pipeline/config.py): misspelt keys fail early
-  - dataset: indoor      # indoor (built-in room) | folder (your photos) | rgbd (RGB-D frames)
+  - dataset: indoor      # indoor (built-in room) | folder (your photos) | rgbd | stereo (pairs)
   - ingest: default      # decode + validate images once, per image
   - sfm: colmap          # colmap (pycolmap incremental SfM) | known_poses (given cameras)
   - views: null          # default: source views per reference view, the run's subset
   - densify: null        # planesweep (per-view depth maps) | pmvs (patches)
   - stereo: null         # sgbm: depth from the dataset's rectified stereo pairs
   - depth_camera: null   # default: filter and register depth-camera frames, metric scale
-  - fuse: null           # depth (fuse depth maps) | tsdf (RGB-D TSDF integration) | hybrid
+  - fuse: null           # depth (depth maps) | hybrid (+ depth camera / stereo) | tsdf (RGB-D)
   - mesh: null           # poisson | delaunay | bpa: surface from the fused cloud
   - measure: null        # default: objects, dimensions, area, volume (measurements.json)
   - texture: null        # mrf (texture atlas by MRF view selection) | vertex (vertex colours)

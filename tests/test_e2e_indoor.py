@@ -16,7 +16,7 @@ from tests.conftest import REPO, cli, manifest, metrics, statuses
 pytestmark = pytest.mark.slow
 
 # These tests are about the engine and SfM; the dense stages have their own end-to-end tests.
-SFM_ONLY = ["+experiment=indoor", "~views", "~densify", "~fuse"]
+SFM_ONLY = ["+experiment=indoor_dense", "~views", "~densify", "~fuse"]
 # A smaller scene for the engine behaviours (kill, concurrency, clusters, sweeps).
 SMALL = [*SFM_ONLY, "dataset.n_views=12"]
 UPSTREAM = ("dataset.", "ingest.", "sfm.extract")

@@ -583,18 +583,19 @@ def test_reports_open_in_headless_chromium(browser, tmp_path):
 
 
 @pytest.mark.slow
-def test_reports_of_a_real_indoor_sweep_open_in_chromium(browser, tmp_path):
-    """A real Hydra multirun of SfM on the built-in scene (default cache: the second job, and
-    any later run of this test, takes everything from the cache)."""
+def test_reports_of_a_real_indoor_sweep_open_in_chromium(browser, tmp_path, tmp_path_factory):
+    """A real Hydra multirun of SfM on the built-in scene (on the cache the end-to-end modules
+    share: the second job, and the later SfM of the same scene, take it from the cache)."""
     sweep = tmp_path / "sweep"
     cli(
         "-m",
-        "+experiment=indoor",
+        "+experiment=indoor_dense",
         "~views",
         "~densify",
         "~fuse",
         "cluster.workers=1,2",  # changes no key
         f"hydra.sweep.dir={sweep}",
+        f"cache.root={tmp_path_factory.getbasetemp() / 'dense_cache'}",
     )
     for job in ("0", "1"):
         man = manifest(sweep / job)

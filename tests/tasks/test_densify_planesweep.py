@@ -288,7 +288,7 @@ def test_colourise_marks_unknown_black():
 # ------------------------------------------------------------------------------------------
 
 UPSTREAM = [
-    "+experiment=indoor",
+    "+experiment=indoor_dense",
     "dataset.n_views=12",
     "dataset.width=320",
     "dataset.height=240",

@@ -272,7 +272,7 @@ def test_cli_composes_pmvs(tmp_path):
     from tests.conftest import cli
 
     proc = cli(
-        "+experiment=indoor",
+        "+experiment=indoor_dense",
         "sfm=known_poses",
         "densify=pmvs",
         "dataset.n_views=4",

@@ -189,7 +189,7 @@ def test_indoor_textured_fscore_and_accuracy(tmp_path_factory, sfm):
     run_dir = tmp_path_factory.mktemp(f"indoor_{sfm}")
     t0 = time.perf_counter()
     cli(
-        "+experiment=indoor",
+        "+experiment=indoor_dense",
         f"sfm={sfm}",
         *DENSE,
         f"hydra.run.dir={run_dir}",
@@ -227,7 +227,7 @@ def _temple_cloud(run_dir):
 
 @pytest.mark.slow
 @needs_data("temple_ring")
-@pytest.mark.parametrize("roi", [False, True])
+@pytest.mark.parametrize("roi", [False])  # with the roi: tests/test_e2e_temple.py
 def test_temple_points_in_the_bounding_box(tmp_path_factory, roi):
     from tests.conftest import cli
 

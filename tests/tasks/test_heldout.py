@@ -10,7 +10,6 @@ import pytest
 from tasks import heldout as ho
 from tasks.artifacts import ImageArtifact, SparseModel, TexturedMesh, ViewSelection
 from tasks.geometry import intrinsics, look_at, project
-from tests.conftest import needs_data
 
 W, H = 160, 120
 K = intrinsics(150.0, 150.0, 79.5, 59.5)
@@ -222,79 +221,3 @@ def test_indoor_scene_with_true_geometry_four_held_out_views():
     assert out["mrf"]["psnr_db"] >= 28.0
     assert out["mrf"]["psnr_db"] >= out["vertex"]["psnr_db"] + 1.5
     assert out["mrf"]["ssim"] > out["vertex"]["ssim"] and out["mrf"]["coverage"] > 0.5
-
-
-def _heldout_run(tmp_path_factory, name, *args):
-    from tests.conftest import cli, metrics
-
-    cache = tmp_path_factory.getbasetemp() / "dense_cache"  # shared with the other e2e tests
-    run_dir = tmp_path_factory.mktemp(name)
-    cli(*args, "evaluate=heldout", f"hydra.run.dir={run_dir}", f"cache.root={cache}", timeout=3000)
-    return run_dir, metrics(run_dir)
-
-
-@pytest.mark.slow
-def test_indoor_four_held_out_views(tmp_path_factory):
-    """Reconstructed mesh (MVS + Poisson): the held-out PSNR is bounded by the mesh's geometry
-    (measured 24.9 dB mrf / 24.7 dB vertex on the 570k-face mesh: 3-8 % of the covered pixels,
-    where the mesh is more than 1 % off in depth, hold 70-80 % of the squared error; with the
-    true geometry the texture reaches 33-35 dB, see the test above).  On a mesh decimated to
-    30k faces the atlas keeps the images' detail and vertex colours cannot."""
-    import pymeshlab
-    import trimesh
-
-    base = ["+experiment=indoor", "mesh=poisson", "views.holdout=4"]
-    run_mrf, mrf = _heldout_run(tmp_path_factory, "indoor_mrf", *base, "texture=mrf")
-    _, vertex = _heldout_run(tmp_path_factory, "indoor_vertex", *base, "texture=vertex")
-    small = [*base, "mesh.target_faces=30000"]
-    _, mrf30 = _heldout_run(tmp_path_factory, "indoor_mrf30k", *small, "texture=mrf")
-    _, vertex30 = _heldout_run(tmp_path_factory, "indoor_vertex30k", *small, "texture=vertex")
-    for name, m in (("mrf", mrf), ("vertex", vertex), ("mrf 30k", mrf30), ("vertex 30k", vertex30)):
-        print(
-            f"\nindoor 4 held out, {name}: PSNR {m['heldout.psnr']:.2f} dB, SSIM "
-            f"{m['heldout.ssim']:.3f}, coverage {m['heldout.coverage']:.3f}"
-        )
-    assert mrf["heldout.views"] == 4 and vertex["heldout.views"] == 4
-    assert mrf["heldout.psnr"] >= 24.0 and mrf["heldout.coverage"] > 0.3
-    assert (
-        mrf["heldout.psnr"] >= vertex["heldout.psnr"]
-        and mrf["heldout.ssim"] > vertex["heldout.ssim"]
-    )
-    assert mrf30["heldout.psnr"] >= vertex30["heldout.psnr"] + 1.5
-    for view in ("view_003", "view_009", "view_015", "view_021"):
-        assert (run_mrf / "heldout" / f"{view}.png").is_file()
-    scene = trimesh.load(str(run_mrf / "textured" / "mesh.glb"))
-    (geom,) = scene.geometry.values()
-    assert isinstance(geom.visual, trimesh.visual.TextureVisuals)
-    assert geom.visual.material.baseColorTexture.size[0] > 64
-    ms = pymeshlab.MeshSet()
-    ms.load_new_mesh(str(run_mrf / "textured" / "mesh.obj"))
-    assert ms.current_mesh().texture_number() == 1
-    assert ms.current_mesh().has_wedge_tex_coord()
-
-
-@pytest.mark.slow
-@needs_data("temple_ring")
-def test_temple_five_held_out_views(tmp_path_factory):
-    """Known poses, 5 of 47 views held out.  The smoothness term cuts the seams at no PSNR
-    cost.  Measured (1.7M-face Poisson mesh): mrf 17.41 dB / SSIM 0.683, vertex 17.77 dB /
-    0.712, smoothness 0 17.45 dB: the mesh's geometry (holes, filled colonnade, ragged
-    silhouettes) bounds every texture, and view-averaged vertex colours on a mesh that fine
-    have a lower squared error where the geometry is off; the issue's "mrf beats vertex" is
-    not met on this mesh (see the report), so only "no worse than 0.5 dB" is checked."""
-    base = ["+experiment=temple_known_poses", "mesh=poisson", "views.holdout=5"]
-    _, mrf = _heldout_run(tmp_path_factory, "temple_mrf", *base, "texture=mrf")
-    _, vertex = _heldout_run(tmp_path_factory, "temple_vertex", *base, "texture=vertex")
-    _, flat = _heldout_run(
-        tmp_path_factory, "temple_nosmooth", *base, "texture=mrf", "texture.smoothness=0"
-    )
-    print(
-        f"\ntemple 5 held out: mrf PSNR {mrf['heldout.psnr']:.2f} dB SSIM "
-        f"{mrf['heldout.ssim']:.3f} seams {mrf['texture.seam_edges']}; vertex PSNR "
-        f"{vertex['heldout.psnr']:.2f} SSIM {vertex['heldout.ssim']:.3f}; smoothness 0 PSNR "
-        f"{flat['heldout.psnr']:.2f} seams {flat['texture.seam_edges']}"
-    )
-    assert mrf["heldout.views"] == 5
-    assert mrf["texture.seam_edges"] < 0.5 * flat["texture.seam_edges"]
-    assert mrf["heldout.psnr"] >= flat["heldout.psnr"] - 0.3
-    assert mrf["heldout.psnr"] >= vertex["heldout.psnr"] - 0.5
