@@ -1067,59 +1067,46 @@ def plan_sgbm(cfg: dict, g) -> dict:
     ds = g.stage("dataset")
     pairs = list(ds.get("stereo_pairs") or [])
     renders = list(ds.get("renders") or [])
-    if pairs:
+    if pairs:  # dataset=stereo
+        nodes, input_name, fn = pairs, "pair", _pair_task
         names = [n.label[len("dataset.stereo_pair[") : -1] for n in pairs]
-        depths = [
-            g.task(
-                _pair_task,
-                name="stereo.sgbm",
-                version=VERSION["sgbm"],
-                params=sgbm,
-                inputs={"pair": node},
-                label=f"stereo.sgbm[{name}]",
-                exports=export_disparity if i < N_EXPORTED else None,
-                describes=f"stereo pair {name}",
-            )
-            for i, (name, node) in enumerate(zip(names, pairs))
-        ]
-        metrics = g.task(
-            _pair_metrics_task,
-            name="stereo.metrics",
-            version=VERSION["pair_metrics"],
-            inputs={"depths": depths, "pairs": pairs},
-            exports=export_metrics,
-            describes=f"{len(depths)} stereo pairs",
-        )
-        return {"depths": depths, "metrics": metrics}
-    if not renders:
+        metrics_fn, metrics_version = _pair_metrics_task, VERSION["pair_metrics"]
+        metrics_inputs = {"pairs": pairs}
+    elif renders:  # the built-in scene
+        nodes, input_name, fn = renders, "view", _stereo_task
+        names = [v["name"] for v in ds.get("views", [])]
+        if len(names) != len(renders):
+            names = [f"view_{i:03d}" for i in range(len(renders))]
+        metrics_fn, metrics_version = _metrics_task, VERSION["metrics"]
+        metrics_inputs = {"views": renders}
+    else:
         raise InputError(
             "stereo needs stereo pairs: the dataset has no rectified stereo views; use "
             "dataset=stereo (a folder of pairs) or the built-in scene (dataset=indoor)"
         )
-    names = [v["name"] for v in ds.get("views", [])]
-    if len(names) != len(renders):
-        names = [f"view_{i:03d}" for i in range(len(renders))]
     depths = [
         g.task(
-            _stereo_task,
+            fn,
             name="stereo.sgbm",
             version=VERSION["sgbm"],
             params=sgbm,
-            inputs={"view": node},
+            inputs={input_name: node},
             label=f"stereo.sgbm[{name}]",
             exports=export_disparity if i < N_EXPORTED else None,
-            describes=f"stereo pair of {name}",
+            describes=f"stereo pair {name}",
         )
-        for i, (name, node) in enumerate(zip(names, renders))
+        for i, (name, node) in enumerate(zip(names, nodes))
     ]
     metrics = g.task(
-        _metrics_task,
+        metrics_fn,
         name="stereo.metrics",
-        version=VERSION["metrics"],
-        inputs={"depths": depths, "views": renders},
+        version=metrics_version,
+        inputs={"depths": depths, **metrics_inputs},
         exports=export_metrics,
         describes=f"{len(depths)} stereo pairs",
     )
+    if pairs:
+        return {"depths": depths, "metrics": metrics}
     out = {"depths": depths, "metrics": metrics}
     if _configured(g, "ingest"):  # the built-in scene's ground-truth mesh, per object
         out["cloud_metrics"] = g.task(
