@@ -36,25 +36,51 @@ Method (hand-written numpy / scipy; the MVS cloud and the consistency test are
 :func:`tasks.fuse.fuse_depth_maps`):
 
 1. MVS cloud: ``fuse=depth`` on the densify depth maps (``min_views``, ``max_rel_depth``, ...).
-2. Auxiliary maps in the model frame: depth-camera frames as they are; stereo maps with the
+2. Auxiliary maps in the model frame, only those of the views in ``selection.used``
+   (:func:`used_view_maps`: a held-out view's depth-camera frame or stereo map would leak
+   the geometry it is later evaluated against into the cloud and the mesh; the depth-camera
+   *scale* task may still use every frame, since SfM registers the held-out views and the
+   scale is no geometry of the scene): depth-camera frames as they are; stereo maps with the
    model pose of their view, depth times ``model_per_m``, pixels below
    ``stereo_min_confidence`` dropped (hole-filled pixels have confidence <= 0.1), every
    ``stereo_stride``-th pixel, normals from the depth (``depth_camera.depth_normals``).
-3. Consistency: :func:`tasks.fuse.fuse_depth_maps` over all auxiliary maps together: a pixel is
+3. MVS points the depth camera contradicts (:func:`contradicted_by_depth_camera`): an MVS
+   point lying in front of the depth-camera surface (the 3 x 3 pixel minimum of the frame's
+   depth, so a silhouette point is judged against the nearer surface) by more than
+   ``mvs_contradict_rel`` of the depth, in at least ``mvs_contradict_min_views`` frames and
+   in at least half of the frames that see it, lies in space the depth camera saw through:
+   dropped before the support test (so the depth-camera points there are not dropped as
+   "supported" by it).  On the built-in scene (``+experiment=indoor``) 9046 of 613683 MVS
+   points (6882 with ``mvs_contradict_rel=0.003``), mostly a lip of MVS points 5-8 mm above
+   the edges of the textureless block's top that Poisson had turned into a fold (block area
+   +3.5 %, no volume: a pinched hole).  The depth camera's own noise (sigma 0.5 mm +
+   0.0015 z^2 per pixel before the bilateral filter, 2.7 mm at 1.2 m; 1.8 mm is the default
+   threshold there) is why a majority of the frames must agree: the removed share is 1.5 %
+   and the textured objects' F-score and accuracy do not drop (below).
+4. Consistency: :func:`tasks.fuse.fuse_depth_maps` over all auxiliary maps together: a pixel is
    kept when ``aux_min_views`` maps (itself included) agree on its depth within
    ``aux_max_rel_depth`` and normal within ``aux_max_normal_deg``; merged per voxel of
    ``aux_voxel_px`` median auxiliary pixel footprints.  A merged point's source is 1 when a
    depth-camera frame contributed to its voxel, else 2.
-4. Support: an auxiliary point with an MVS point within ``support_voxels`` auxiliary voxels
+5. Support: an auxiliary point with an MVS point within ``support_voxels`` auxiliary voxels
    (scipy k-d tree) is where MVS already has the surface: dropped; with
    ``prefer_depth_camera`` a stereo point within that radius of a depth-camera point too
    (the depth camera is the more accurate source where both see: on the built-in scene
    median 0.47 mm against stereo's 0.78 mm on the textured objects).
-5. Visibility (free space): an auxiliary point X that projects, in ``free_space_min_views`` or
+6. Visibility (free space): an auxiliary point X that projects, in ``free_space_min_views`` or
    more MVS depth maps j, in front of the MVS surface j saw there
    (``z_j(X) < (1 - free_space_rel) D_j``) lies in space camera j saw through: dropped.
-6. The cloud is the MVS cloud (unchanged) followed by the kept auxiliary points; visibility
-   lists refer to the model's views (an auxiliary map's view is the view of the same name).
+7. The cloud is the MVS cloud (less the contradicted points) followed by the kept auxiliary
+   points; visibility lists refer to the model's views (an auxiliary map's view is the view
+   of the same name).
+
+Measured on ``+experiment=indoor`` (4 views held out, their 4 depth-camera frames left out;
+20 frames fused): 623504 points, 97.0 % MVS, 3.0 % depth camera; block completeness@5mm
+0.942 (MVS alone 0.384), block precision 0.995 (0.906 without the contradiction test);
+textured objects' F-score 0.950 (MVS alone 0.887), accuracy mean 0.80 mm, median 0.509 mm
+(MVS alone 0.91 / 0.511 mm).  ``+experiment=indoor_hybrid`` (all 24 views): 11214 of
+694634 MVS points contradicted, block completeness 0.939, textured F-score 0.973 (0.919),
+median accuracy 0.53 mm (0.53 mm).
 
 Shapes: points (P, 3) float32 model frame, normals (P, 3), colours (P, 3) uint8, source (P,)
 int8; depth maps (H, W) z-depth in model units.  Conventions: :mod:`tasks.geometry`.
@@ -97,6 +123,12 @@ DEFAULT_PARAMS: dict = {
     "support_voxels": 1.5,  # an MVS point within this many auxiliary voxels: supported
     "free_space_rel": 0.02,  # in front of an MVS depth D by more than this share of D ...
     "free_space_min_views": 1,  # ... in this many MVS depth maps: a free-space violation
+    # MVS points the depth camera contradicts: in front of the depth-camera surface (3 x 3
+    # pixel minimum) by more than this share of its depth ...
+    "mvs_contradict_rel": 0.0015,
+    # ... in at least this many depth-camera frames and in at least half of the frames that
+    # see the point there (0: off; MVS is kept unchanged)
+    "mvs_contradict_min_views": 2,
     "compare_mvs": True,  # also report the MVS cloud's own dense.* as dense.mvs_only.*
     # --- evaluation (dense.metrics), as fuse=depth ---------------------------------------
     **{k: fuse.DEFAULT_PARAMS[k] for k in fuse.EVAL_KEYS},
@@ -251,28 +283,91 @@ def stereo_scale_task(
 
 
 def free_space_violations(
-    points: np.ndarray, depth_maps: Sequence[DepthMap], rel: float
-) -> np.ndarray:
+    points: np.ndarray,
+    depth_maps: Sequence[DepthMap],
+    rel: float,
+    window: int = 1,
+    return_seen: bool = False,
+):
     """(N,) int: in how many maps the (N, 3) model-frame points lie in front of the surface.
 
-    A point projecting into map j at a pixel with depth D (nearest pixel), at z-depth
-    ``0 < z < (1 - rel) D``, lies in the free space between camera j and what it saw.
+    A point projecting into map j at a pixel with depth D, at z-depth ``0 < z < (1 - rel) D``,
+    lies in the free space between camera j and what it saw.  ``D`` is the nearest pixel's
+    depth (``window`` 1) or the smallest valid depth of the ``window`` x ``window`` pixels
+    around it (3: at a depth edge the nearer surface counts, so a point on a silhouette is
+    not judged against the background just beside it).  With ``return_seen`` also (N,) int:
+    in how many maps the point projects onto a valid pixel.
     """
     count = np.zeros(len(points), np.int32)
+    seen = np.zeros(len(points), np.int32)
     if len(points) == 0:
-        return count
+        return (count, seen) if return_seen else count
     for dm in depth_maps:
         D = np.asarray(dm.depth_z_m, np.float64)
         if D.size == 0:
             continue
+        if int(window) > 1:
+            from scipy.ndimage import minimum_filter
+
+            D = minimum_filter(np.where(np.isfinite(D), D, np.inf), size=int(window))
+            D = np.where(np.isfinite(D), D, np.nan)
         u, v, z = fuse._project(points, np.asarray(dm.K, np.float64), np.asarray(dm.cam_from_world))
         h, w = D.shape
         ui, vi = np.rint(u), np.rint(v)
         ok = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
         d = D[np.where(ok, vi, 0).astype(np.int64), np.where(ok, ui, 0).astype(np.int64)]
+        ok &= np.isfinite(d)
+        seen += ok
         with np.errstate(invalid="ignore"):
-            count += ok & np.isfinite(d) & (z < (1.0 - rel) * d)
-    return count
+            count += ok & (z < (1.0 - rel) * d)
+    return (count, seen) if return_seen else count
+
+
+def contradicted_by_depth_camera(
+    points: np.ndarray, frames: Sequence[DepthMap], rel: float, min_views: int
+) -> np.ndarray:
+    """(N,) bool: MVS points that the depth-camera frames see through.
+
+    A point is contradicted when it lies in front of the depth-camera surface (the 3 x 3
+    pixel minimum of :func:`free_space_violations`) by more than ``rel`` of its depth in at
+    least ``min_views`` frames and in at least half of the frames that see it there (a
+    majority, so the depth camera's own per-pixel noise does not remove good points).
+    """
+    if min_views <= 0 or not len(frames) or not len(points):
+        return np.zeros(len(points), bool)
+    count, seen = free_space_violations(points, frames, rel, window=3, return_seen=True)
+    return (count >= int(min_views)) & (2 * count >= seen)
+
+
+def _subset_cloud(cloud: PointCloud, keep: np.ndarray) -> PointCloud:
+    """The points of ``cloud`` where ``keep`` (P,) is True, visibility lists included."""
+    n = len(cloud.points_xyz)
+    idx = np.flatnonzero(keep)
+
+    def sub(a):
+        a = np.asarray(a)
+        return a[idx] if len(a) == n else a
+
+    off = np.asarray(cloud.vis_offsets, np.int64)
+    if len(off) == n + 1:
+        views = np.asarray(cloud.vis_views, np.int32)
+        counts = np.diff(off)
+        new_off = np.concatenate([[0], np.cumsum(counts[idx])]).astype(np.int64)
+        owner = np.repeat(np.arange(n), counts)
+        vis = views[: off[-1]][np.asarray(keep, bool)[owner]]
+    else:
+        new_off, vis = cloud.vis_offsets, cloud.vis_views
+    return PointCloud(
+        points_xyz=sub(cloud.points_xyz),
+        normals=sub(cloud.normals),
+        colors=sub(cloud.colors),
+        score=sub(cloud.score),
+        source=sub(cloud.source),
+        vis_offsets=new_off,
+        vis_views=vis,
+        names=list(cloud.names),
+        units=cloud.units,
+    )
 
 
 def _median_footprint(maps: Sequence[DepthMap], roi=None) -> float:
@@ -323,6 +418,21 @@ def hybrid_fusion(
         raise ValueError(f"{n_aux} auxiliary maps but {len(aux_sources)} sources / colours")
     aux_view_index = np.full(n_aux, -1) if aux_view_index is None else np.asarray(aux_view_index)
     usable = [k for k, dm in enumerate(aux_maps) if np.isfinite(dm.depth_z_m).any()]
+    dc_frames = [aux_maps[k] for k in usable if aux_sources[k] == SOURCE_DEPTH_CAMERA]
+    bad = contradicted_by_depth_camera(
+        np.asarray(mvs.points_xyz, np.float64).reshape(-1, 3),
+        dc_frames,
+        float(p["mvs_contradict_rel"]),
+        int(p["mvs_contradict_min_views"]),
+    )
+    if bad.any():
+        log.info(
+            "fuse=hybrid: %d of %d MVS points lie where the depth camera sees through them: "
+            "dropped",
+            int(bad.sum()),
+            len(bad),
+        )
+        mvs = _subset_cloud(mvs, ~bad)
     foot = _median_footprint([aux_maps[k] for k in usable], roi)
     empty = PointCloud(points_xyz=np.zeros((0, 3), np.float32))
     if not usable or not np.isfinite(foot):
@@ -473,10 +583,35 @@ def source_shares(cloud: PointCloud) -> dict:
 # Stage wiring
 # ------------------------------------------------------------------------------------------
 
-VERSION = {"hybrid": "1", "stereo_scale": "1", "metrics": "1"}
+VERSION = {"hybrid": "2", "stereo_scale": "1", "metrics": "1"}
 
 HybridFuseConfig = schema("HybridFuseConfig", "tasks.fuse_hybrid:plan_hybrid", DEFAULT_PARAMS)
 CONFIGS = {("fuse", "hybrid"): HybridFuseConfig}
+
+
+def used_view_maps(maps: Sequence, selection) -> tuple[list, int]:
+    """The auxiliary maps (depth-camera frames, stereo maps) of the views the run uses.
+
+    A map belongs to the view of its ``name``; it is kept when that view is in
+    ``selection.used`` (:class:`~tasks.artifacts.ViewSelection`) and not ``held_out``, so no
+    held-out view contributes geometry to the cloud (and through it to the mesh the held-out
+    views are then compared against).  A map whose name is no view of the selection is left
+    out too.  With no selection, or an empty ``used``, every map is kept.  Returns
+    ``(kept maps, number left out)``.
+    """
+    maps = list(maps)
+    if selection is None:
+        return maps, 0
+    used = np.asarray(getattr(selection, "used", np.zeros(0, bool)), bool).reshape(-1)
+    names = list(getattr(selection, "names", []) or [])
+    if used.size == 0 or len(names) != used.size:
+        return maps, 0
+    held = np.asarray(getattr(selection, "held_out", np.zeros(0, bool)), bool).reshape(-1)
+    if held.size == used.size:
+        used = used & ~held
+    ok = {n for n, u in zip(names, used) if u}
+    kept = [m for m in maps if m.name in ok]
+    return kept, len(maps) - len(kept)
 
 
 def _hybrid_task(
@@ -507,7 +642,16 @@ def _hybrid_task(
         rgb = fuse.undistort_rgb(im.rgb, K, model.dist[i] if len(model.dist) else None)
         return resample_colour(rgb, K, K_grid, shape)
 
-    for dm in frames or []:
+    frames, dropped = used_view_maps(frames or [], selection)
+    stereo, dropped_st = used_view_maps(stereo or [], selection)
+    if dropped or dropped_st:
+        log.info(
+            "fuse=hybrid: %d depth-camera frames and %d stereo maps of views not in use "
+            "(held out or outside views.subset) left out",
+            dropped,
+            dropped_st,
+        )
+    for dm in frames:
         z = np.asarray(dm.depth_z_m)
         if z.size == 0 or not np.isfinite(np.asarray(dm.cam_from_world)).all():
             continue  # a frame the depth camera stage could not register

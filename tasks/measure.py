@@ -105,6 +105,30 @@ vertical base (or between the Poisson re-mesh and the open mesh).
 Dimensions ``sqrt(2 sigma^2 + (u_s d)^2)``, area ``sqrt((2 u_s A)^2 + dA_base^2)``, volume
 ``sqrt((A sigma)^2 + (3 u_s V)^2 + dV_base^2)``.
 
+Measured on ``+experiment=indoor`` (SfM in arbitrary units, 4 views held out, depth-camera
+scale, ``fuse=hybrid``, ``mesh=poisson`` decimated to 150k faces as the preset sets; relative
+errors against the ground truth; in brackets the areas on the undecimated 611k-face mesh
+of the cloud with ``fuse.mvs_contradict_rel=0.003``):
+
+    object     dim_x   dim_y   dim_z   area             volume
+    box        0.01 %  0.03 %  0.00 %  0.86 % (1.30 %)  0.14 %
+    cylinder   0.59 %  0.29 %  0.53 %  0.29 % (0.65 %)  0.01 %
+    sphere     0.06 %  0.02 %  0.09 %  1.43 % (1.69 %)  0.63 %
+    block      0.50 %  0.21 %  0.13 %  0.14 % (0.71 %)  0.20 %
+
+(acceptance: dimensions 1 %, area and volume 2 %, the textureless block 3 %).  Before the two
+fixes that got there the box's area was 2.05 % and the block's 3.55 % with no volume: the
+block's area came from a fold along its top edges (MVS points 5-8 mm above the edge, now
+dropped by ``fuse=hybrid`` where the depth camera sees through them), and its volume was
+missing because one hole's boundary passed a vertex twice, so the fan over it put four faces
+on one edge (:func:`boundary_loops` now splits such a walk into simple loops).  The remaining
+area excess is surface roughness (the box's top: area / projected area 1.029) and the
+sphere's unseen bottom; ``measure.smooth_length=3`` lowers box / block areas to 1.72 / 3.01 %
+on the older mesh but is not needed now.  Not yet met: on ``+experiment=indoor_hybrid`` (all
+24 views, no held-out views; 150k faces) the block's area is 4.6 % too large (x-facing ends
++7 % in projection: MVS points fattened around its vertical edges, one closed tube of
+surface at a corner); box / cylinder / sphere there: area 0.48 / 0.47 / 0.27 %.
+
 Shapes: vertices (V, 3) float64 model frame, faces (F, 3) int; heights are signed distances to
 the support plane along its normal (model units).
 """
@@ -238,7 +262,11 @@ def boundary_loops(F: np.ndarray, nv: int) -> list[np.ndarray]:
 
     A boundary edge is one that a single face uses; the loop follows that face's direction
     (a->b), so the face closing the hole must use b->a.  Non-manifold junctions are walked
-    greedily; open chains (a broken boundary) are returned as they are.
+    greedily; a walk that comes back to a vertex it already passed (a boundary pinched at
+    one vertex, a figure eight) is split there into simple loops, so that each loop visits a
+    vertex once (a fan over a loop that visits a vertex twice would put that vertex's spoke
+    in four faces: a non-manifold edge); open chains (a broken boundary) are returned as they
+    are.
     """
     if len(F) == 0:
         return []
@@ -252,6 +280,7 @@ def boundary_loops(F: np.ndarray, nv: int) -> list[np.ndarray]:
     while nxt:
         start = next(iter(nxt))
         loop = [start]
+        where = {start: 0}
         cur = start
         while True:
             outs = nxt.get(cur)
@@ -262,6 +291,15 @@ def boundary_loops(F: np.ndarray, nv: int) -> list[np.ndarray]:
                 del nxt[cur]
             if nb == start:
                 break
+            if nb in where:  # a pinch: the part since nb's last visit is a loop of its own
+                k = where[nb]
+                loops.append(np.asarray(loop[k:], np.int64))
+                for x in loop[k + 1 :]:
+                    del where[x]
+                del loop[k + 1 :]
+                cur = nb
+                continue
+            where[nb] = len(loop)
             loop.append(nb)
             cur = nb
         loops.append(np.asarray(loop, np.int64))

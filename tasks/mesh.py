@@ -32,8 +32,11 @@ Methods
       the sum over the point's visibility list of ``n . (c_view - x) / |c_view - x|``; points
       without visibility use the cameras that they project into; missing normals are first
       estimated by open3d from ``normal_knn`` neighbours).  Poisson closes every surface, so it
-      is trimmed (hand-written): vertices farther than ``max_dist_spacing`` median point
-      spacings from the nearest input point go, and vertices below the ``density_quantile``
+      is trimmed (hand-written): vertices farther than ``max_dist_spacing`` point spacings
+      from the nearest input point go (``trim_spacing``: ``global`` the cloud's median
+      nearest-neighbour distance; ``local`` the larger of that and the nearest point's own
+      spacing, :func:`local_spacing`, so a tighter margin can be used on dense MVS regions
+      without cutting the sparser depth-camera ones), and vertices below the ``density_quantile``
       quantile of Poisson's density (the octree depth of its samples) go; then only faces
       inside the region of interest stay.  Vertex colours: inverse-distance mean of the
       ``color_knn`` nearest points.
@@ -70,6 +73,40 @@ fused cloud itself scores F 0.911):
     poisson depth 10  2.1M     92.7    0.916   0.972      0.866         0.995 0.998 0.995 0.608
     delaunay           70k     10.0    0.906   0.975      0.845         0.977 0.978 0.961 0.470
     bpa               358k     23.1    0.901   0.975      0.838         0.981 0.980 0.980 0.467
+
+Trimming on ``+experiment=indoor`` (4 views held out, hybrid cloud of 626k points made with
+``fuse.mvs_contradict_rel=0.003``, depth 9;
+held-out PSNR of ``texture=mrf`` over the covered pixels; measurement: ``measure=default``
+relative area errors, the rest within 1 %):
+
+    trimming            faces  F      held-out PSNR / coverage  box / cyl / sphere / block area
+    global 6 (default)  611k   0.955  29.13 dB / 0.393          1.30 / 0.65 / 1.69 / 0.71 %
+    global 3            536k   0.944  29.56 dB / 0.367          1.27 / 4.03 / 25.0 / 51.7 %
+    local 4             611k   0.958  29.44 dB / 0.395          1.30 / 1.13 / 2.42 / 0.26 %
+    local 3             593k   0.958  29.70 dB / 0.390          1.32 / 3.23 / 1.69 / 0.68 %
+
+(global 3 cuts holes into the sparser depth-camera surface of the block and into the sphere;
+the local margins keep them but move the cylinder's or the sphere's area past 2 %, so the
+default stays global 6; ``texture=vertex`` on the default mesh: 28.54 dB).
+
+Decimation (``target_faces``, pymeshlab quadric edge collapse) on the same cloud, default
+trimming: ``+experiment=indoor`` sets ``mesh.target_faces=150000`` (with today's default
+cloud, ``mvs_contradict_rel=0.0015``: F 0.955, areas 0.86 / 0.29 / 1.43 / 0.14 %, PSNR
+29.10 / 26.96 dB):
+
+    faces         F      box / cyl / sphere / block area  PSNR mrf / vertex  (coverage 0.393)
+    611k (none)   0.955  1.30 / 0.65 / 1.69 / 0.71 %      29.13 / 28.54 dB
+    150k          0.955  1.03 / 0.49 / 1.45 / 0.48 %      29.03 / 26.98 dB
+    150k, local 3 0.958  1.07 / 3.26 / 1.46 / 1.14 %      29.67 / 27.27 dB (coverage 0.391)
+
+The quadric collapse keeps the geometry (F-score, dimensions within 0.7 %) and removes part of
+the noise-scale roughness that inflates the measured areas; at 611k faces the vertices are
+about 1.3 pixels apart in the held-out views (median edge 3.0 mm, pixel footprint ~2.3 mm at
+1.2 m, f = 525 px), so vertex colours already resolve nearly what the images do and the
+texture adds only 0.6 dB; at 150k (edges 5.6 mm) the atlas carries the detail (+2.05 dB).
+Local trimming at 3 spacings takes more of Poisson's extrapolated rims (+0.6 dB held-out
+PSNR, F 0.958) but changes the cylinder's open side that the measure closure fills from the
+base (area 3.26 %), so it is not the default.
 
 (depth 9 is the default; ``mesh=delaunay mesh.source=depth_camera`` with
 ``depth_camera=default``: 22k faces, 6.8 s, F 0.935, block 0.968).  The textureless block is
@@ -136,8 +173,12 @@ POISSON_PARAMS: dict = {
     "orient_normals": "auto",  # auto | visibility | keep: orient normals towards the cameras
     # that saw each point (auto: when the cloud has cameras to use)
     "normal_knn": 20,  # neighbours for normals the cloud lacks (open3d estimate_normals)
-    "max_dist_spacing": 6.0,  # trim vertices farther than this many median point spacings
-    # from the nearest input point (None or 0: off)
+    "max_dist_spacing": 6.0,  # trim vertices farther than this many point spacings from
+    # the nearest input point (None or 0: off) ...
+    "trim_spacing": "global",  # ... global: the cloud's median spacing | local: the larger of
+    # that and the nearest point's own spacing (median nearest-neighbour distance of its
+    # trim_knn nearest points: sparser depth-camera regions keep a wider margin)
+    "trim_knn": 8,
     "density_quantile": 0.0,  # trim vertices below this quantile of Poisson's density (0: off)
     "color_knn": 4,  # vertex colour: inverse-distance mean of this many nearest points
     **CLEAN_PARAMS,
@@ -347,6 +388,19 @@ def median_spacing(points: np.ndarray, max_samples: int = 20000) -> float:
     if not s > 0:
         raise InputError("mesh: all points coincide; no surface can be made")
     return s
+
+
+def local_spacing(points: np.ndarray, knn: int = 8, tree=None) -> np.ndarray:
+    """(P,) each point's own spacing: the median nearest-neighbour distance of its ``knn``
+    nearest points (itself included), so one isolated point does not set it."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    tree = tree if tree is not None else cKDTree(P)
+    k = max(2, int(knn))
+    _, idx = tree.query(P, k=min(k, len(P)), workers=1)
+    d1, _ = tree.query(P, k=2, workers=1)
+    return np.median(d1[:, 1][idx], axis=1)
 
 
 def colours_from_points(
@@ -828,13 +882,19 @@ def poisson_mesh(
     keep = np.ones(len(V), bool)
     spacing = median_spacing(P)
     max_dist = p["max_dist_spacing"]
+    if p["trim_spacing"] not in ("global", "local"):
+        raise InputError(f"mesh.trim_spacing={p['trim_spacing']!r}: use global or local")
     if max_dist:
-        d, _ = cKDTree(P).query(V, k=1, workers=1)
-        far = d > float(max_dist) * spacing
+        tree = cKDTree(P)
+        d, nearest = tree.query(V, k=1, workers=1)
+        unit = np.full(len(V), spacing)
+        if p["trim_spacing"] == "local":
+            unit = np.maximum(unit, local_spacing(P, int(p["trim_knn"]), tree)[nearest])
+        far = d > float(max_dist) * unit
         keep &= ~far
         notes.append(
-            f"trimmed {int(far.sum())} vertices farther than {float(max_dist):g} spacings "
-            f"({float(max_dist) * spacing:.4g}) from the points"
+            f"trimmed {int(far.sum())} vertices farther than {float(max_dist):g} "
+            f"{p['trim_spacing']} spacings (median spacing {spacing:.4g}) from the points"
         )
     q = float(p["density_quantile"] or 0.0)
     if q > 0:

@@ -126,6 +126,82 @@ def test_points_in_front_of_the_mvs_surface_are_dropped(scene):
     assert viol.tolist() == [3, 0]  # in front of the plane in all three maps; behind: none
 
 
+def test_held_out_views_give_no_auxiliary_points(scene):
+    """Only the frames of views in ``selection.used`` are fused: a held-out view's depth
+    camera frame must not put its geometry into the cloud (it is evaluated against it)."""
+    from tasks.artifacts import ViewSelection
+
+    ps, mvs_maps, mvs, dc_maps = scene
+    names = [f"v{k}" for k in range(3)]
+    model = SparseModel(
+        names=names,
+        width=[160] * 3,
+        height=[120] * 3,
+        registered=np.ones(3, bool),
+        K=np.stack([K_MVS] * 3),
+        dist=np.zeros((3, 4)),
+        cam_from_world=np.stack(ps),
+    )
+
+    def run(used, held):
+        sel = ViewSelection(names=names, used=np.array(used), held_out=np.array(held))
+        return FH._hybrid_task({}, mvs, mvs_maps, [], model, sel, frames=dc_maps)
+
+    n_mvs = len(mvs.points_xyz)
+    every = run([True] * 3, [False] * 3)
+    assert len(every.points_xyz) > n_mvs + 150  # three frames agree: the hole is filled
+    # v1 and v2 held out: one frame is left, and one frame alone is not consistent
+    one = run([True, False, False], [False, True, True])
+    assert len(one.points_xyz) == n_mvs
+    # v2 held out: the points come from v0 and v1 only
+    two = run([True, True, False], [False, False, True])
+    assert len(two.points_xyz) > n_mvs + 150
+    off = two.vis_offsets
+    assert set(two.vis_views[off[n_mvs] :].tolist()) <= {0, 1}
+    kept, dropped = FH.used_view_maps(dc_maps, ViewSelection(names=names))
+    assert len(kept) == 3 and dropped == 0  # no subset given: every view is in use
+    sel = ViewSelection(names=names, used=np.array([True, True, False]))
+    kept, dropped = FH.used_view_maps(dc_maps + [plane_map(ps[0], K_DC, 8, 6, name="x")], sel)
+    assert [m.name for m in kept] == ["v0", "v1"] and dropped == 2  # v2 and a stranger
+
+
+def test_mvs_points_the_depth_camera_sees_through_are_dropped(scene):
+    """A spurious MVS patch 0.05 above the plane (a lip) goes when the depth-camera frames
+    see the plane behind it; the MVS points on the plane stay."""
+    ps, mvs_maps, _, dc_maps = scene
+    full = [plane_map(P, K_MVS, 160, 120, name=f"v{k}") for k, P in enumerate(ps)]
+    plane = fuse.fuse_depth_maps(full, [None] * 3, {"min_views": 2})
+    plane.names = [f"v{k}" for k in range(3)]
+    g = np.linspace(-0.1, 0.1, 21)
+    lip = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    lip = np.hstack([lip, np.full((len(lip), 1), 0.05)]).astype(np.float32)
+    n0 = len(plane.points_xyz)
+    off = np.asarray(plane.vis_offsets, np.int64)
+    mvs = PointCloud(
+        points_xyz=np.concatenate([plane.points_xyz, lip]),
+        normals=np.concatenate([plane.normals, np.tile([[0, 0, 1.0]], (len(lip), 1))]),
+        colors=np.zeros((n0 + len(lip), 3), np.uint8),
+        score=np.ones(n0 + len(lip), np.float32),
+        vis_offsets=np.concatenate([off, off[-1] + 2 * np.arange(1, len(lip) + 1)]),
+        vis_views=np.concatenate([plane.vis_views, np.tile([0, 1], len(lip))]).astype(np.int32),
+        names=list(plane.names),
+        units="m",
+    )
+    bad = FH.contradicted_by_depth_camera(np.asarray(mvs.points_xyz, float), dc_maps, 0.003, 2)
+    assert bad[n0:].all() and not bad[:n0].any()
+    cloud = FH.hybrid_fusion(mvs, full, dc_maps, [None] * 3, [1, 1, 1])
+    assert np.abs(cloud.points_xyz[:, 2]).max() < 1e-3  # the lip is gone, the plane is kept
+    assert (cloud.source == 0).sum() == n0
+    # visibility lists follow the kept points
+    assert len(cloud.vis_offsets) == len(cloud.points_xyz) + 1
+    assert cloud.vis_offsets[-1] == len(cloud.vis_views)
+    np.testing.assert_array_equal(cloud.vis_views[: off[-1]], plane.vis_views)
+    off_mode = FH.hybrid_fusion(
+        mvs, full, dc_maps, [None] * 3, [1, 1, 1], {"mvs_contradict_min_views": 0}
+    )
+    assert (off_mode.points_xyz[:, 2] > 0.04).sum() == len(lip)  # off: MVS kept as it is
+
+
 def test_consistency_needs_two_auxiliary_maps(scene):
     _, mvs_maps, mvs, dc_maps = scene
     one = FH.hybrid_fusion(mvs, mvs_maps, dc_maps[:1], [None], [1])
@@ -279,34 +355,4 @@ def test_stereo_stride_keeps_the_geometry_and_depth_camera_comes_first(scene):
     assert (mixed.source == FH.SOURCE_DEPTH_CAMERA).sum() > 150
 
 
-# ------------------------------------------------------------------------------------------
-# End to end (slow): the acceptance numbers of the issue on the built-in scene
-# ------------------------------------------------------------------------------------------
-
-
-@pytest.mark.slow
-def test_indoor_hybrid_fills_the_textureless_block(tmp_path_factory):
-    from tests.conftest import cli, metrics
-
-    cache = tmp_path_factory.getbasetemp() / "dense_cache"  # shared with test_fuse's runs
-    run_dir = tmp_path_factory.mktemp("indoor_hybrid")
-    cli("+experiment=indoor_hybrid", f"hydra.run.dir={run_dir}", f"cache.root={cache}")
-    m = metrics(run_dir)
-    print(
-        f"\nindoor_hybrid: block completeness {m['dense.block.completeness']:.3f} "
-        f"(MVS alone {m['dense.mvs_only.block.completeness']:.3f}), textured accuracy "
-        f"{1000 * m['dense.textured.accuracy_median_m']:.3f} mm (MVS alone "
-        f"{1000 * m['dense.mvs_only.textured.accuracy_median_m']:.3f} mm), "
-        f"depth-camera share {m['dense.source.depth_camera']:.3f}"
-    )
-    assert m["dense.block.completeness"] >= 0.9
-    assert m["dense.mvs_only.block.completeness"] < 0.7  # what the depth camera adds
-    tex, tex_mvs = (
-        m["dense.textured.accuracy_median_m"],
-        m["dense.mvs_only.textured.accuracy_median_m"],
-    )
-    assert tex <= 1.1 * tex_mvs
-    assert m["dense.textured.fscore"] >= m["dense.mvs_only.textured.fscore"]
-    assert 0 < m["dense.source.depth_camera"] < 0.2 and m["dense.source.stereo"] == 0
-    header = (run_dir / "dense.ply").read_bytes()[:600]
-    assert b"property uchar source" in header
+# End to end on the built-in scene: tests/test_e2e_full.py

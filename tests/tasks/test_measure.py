@@ -11,7 +11,6 @@ import pytest
 
 from tasks import measure
 from tasks.artifacts import DatasetMeta, InputError, Metrics, TriangleMesh
-from tests.conftest import cli, manifest, metrics, statuses
 
 # ------------------------------------------------------------------------ synthetic meshes
 
@@ -125,6 +124,26 @@ def test_cut_above_splits_faces_and_keeps_orientation():
     assert topo["inconsistent_edges"] == 0 and topo["nonmanifold_edges"] == 0
     loops = measure.boundary_loops(Fc, len(Vc))
     assert len(loops) == 1 and np.allclose(Vc[loops[0], 2], 0.25)
+
+
+def test_pinched_boundary_is_split_into_simple_loops_and_filled_manifold():
+    # two squares of a surface meeting at one corner (vertex 0): the boundary passes vertex 0
+    # twice; one fan over that walk would give the spoke to vertex 0 four faces
+    V = np.array(
+        [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [-1, 0, 0], [-1, -1, 0], [0, -1, 0]],
+        float,
+    )
+    quads = [[0, 1, 2, 3], [0, 4, 5, 6]]
+    for shift in range(4):  # every start of the walk, the pinch vertex's included
+        F = np.array([[q[0], q[1], q[2]] for q in quads] + [[q[0], q[2], q[3]] for q in quads])
+        F = np.roll(F, shift, axis=0)
+        loops = measure.boundary_loops(F, len(V))
+        assert sorted(len(lp) for lp in loops) == [4, 4]
+        assert all(len(set(lp.tolist())) == len(lp) for lp in loops)
+        Vf, Ff, filled, left = measure._fill_holes(V, F, loops, 10.0)
+        assert filled == 2 and not left
+        topo = measure.topology(Ff, len(Vf))
+        assert topo["nonmanifold_edges"] == 0 and topo["inconsistent_edges"] == 0
 
 
 def test_box_and_cylinder_on_a_plane_are_found_and_measured():
@@ -306,33 +325,4 @@ def test_uncertainty_and_json_are_plain():
         assert all(v is None or (math.isfinite(v) and v >= 0) for v in o["uncertainty"].values())
 
 
-# ----------------------------------------------------------------- end to end (slow)
-
-
-@pytest.mark.slow
-def test_indoor_measure_end_to_end_and_rerun_only_measure(tmp_path):
-    args = ["+experiment=indoor", "depth_camera=default", "mesh=poisson", "measure=default"]
-    run = tmp_path / "a"
-    cli(*args, f"hydra.run.dir={run}")
-    doc = json.loads((run / "measurements.json").read_text())
-    assert doc["units"] == "m" and "depth camera" in doc["scale"]["source"]
-    assert {"box", "cylinder", "sphere"} <= {o.get("gt_name") for o in doc["objects"]}
-    m = metrics(run)
-    for name in ("box", "cylinder", "sphere"):
-        assert m[f"measure.{name}.volume.rel_error"] < 0.03
-    assert (run / "measure" / "objects.png").is_file()
-    run2 = tmp_path / "b"
-    cli(*args, "measure.base=vertical", f"hydra.run.dir={run2}")
-    st = statuses(manifest(run2))
-    computed = {k for k, v in st.items() if v == "computed"}
-    assert computed == {"measure.objects", "measure.metrics"}, computed
-
-
-@pytest.mark.slow
-def test_arbitrary_units_without_scale_source(tmp_path):
-    run = tmp_path / "c"
-    cli("+experiment=indoor", "mesh=poisson", "measure=default", f"hydra.run.dir={run}")
-    doc = json.loads((run / "measurements.json").read_text())
-    assert doc["units"] == "arbitrary units" and doc["metric"] is False
-    assert "how_to_fix" in doc
-    assert not any(k.startswith("measure.") and k.endswith("rel_error") for k in metrics(run))
+# End to end on the built-in scene: tests/test_e2e_full.py

@@ -334,6 +334,30 @@ def test_unknown_and_bad_params_are_clear_errors():
         M.poisson_mesh(cloud, {"depth": 30})
     with pytest.raises(InputError, match="orient_normals"):
         M.poisson_mesh(cloud, {"orient_normals": "sideways"})
+    with pytest.raises(InputError, match="trim_spacing"):
+        M.poisson_mesh(cloud, {"trim_spacing": "nearest"})
+
+
+def test_local_spacing_follows_the_density_and_local_trimming_keeps_sparse_parts():
+    # a plane: a fine grid (1 mm) on x < 0, a coarse one (4 mm) on x > 0
+    fine = np.stack(np.meshgrid(np.arange(-0.2, 0.0, 0.001), np.arange(0, 0.1, 0.001)), -1)
+    coarse = np.stack(np.meshgrid(np.arange(0.002, 0.2, 0.004), np.arange(0, 0.1, 0.004)), -1)
+    xy = np.concatenate([fine.reshape(-1, 2), coarse.reshape(-1, 2)])
+    P = np.hstack([xy, np.zeros((len(xy), 1))])
+    s = M.local_spacing(P, 8)
+    inner = np.abs(P[:, 0]) > 0.02
+    assert np.allclose(s[inner & (P[:, 0] < 0)], 0.001, rtol=0.05)
+    assert np.allclose(s[inner & (P[:, 0] > 0)], 0.004, rtol=0.05)
+    # a surface point 7 mm beside the coarse part: farther than 3 global (median 1 mm)
+    # spacings, within 3 local (4 mm) ones
+    V = np.array([[0.1, 0.05, 0.007], [-0.1, 0.05, 0.007]])
+    from scipy.spatial import cKDTree
+
+    d, i = cKDTree(P).query(V)
+    g = M.median_spacing(P)
+    assert g == pytest.approx(0.001, rel=0.05)
+    unit = np.maximum(g, s[i])
+    assert (d > 3 * g).all() and d[0] < 3 * unit[0] and d[1] > 3 * unit[1]
 
 
 # ------------------------------------------------------------------------------ outputs
@@ -383,20 +407,4 @@ def test_mesh_ply_round_trip(tmp_path):
     assert np.allclose(np.asarray(back.vertex_colors), 7 / 255)
 
 
-# ------------------------------------------------------------------------------ end to end
-
-
-@pytest.mark.slow
-def test_indoor_poisson_mesh_and_a_mesh_only_rerun(tmp_path):
-    from tests.conftest import cli, manifest, metrics
-
-    args = ["+experiment=indoor", "mesh=poisson", "mesh.depth=8"]
-    first = tmp_path / "a"
-    cli(*args, f"hydra.run.dir={first}")
-    m = metrics(first)
-    assert m["mesh.faces"] > 50000 and m["mesh.fscore"] > 0.85
-    assert (first / "mesh.ply").is_file() and len(list((first / "mesh_views").glob("*.png"))) == 3
-    second = tmp_path / "b"
-    cli(*args, "mesh.max_dist_spacing=5", f"hydra.run.dir={second}")
-    computed = {t["name"] for t in manifest(second)["tasks"] if t["status"] == "computed"}
-    assert computed == {"mesh.poisson", "mesh.metrics", "mesh.views"}
+# End to end on the built-in scene: tests/test_e2e_full.py
