@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import logging
 import re
-import shutil
 import time
 from html.parser import HTMLParser
 from pathlib import Path
@@ -21,10 +20,6 @@ from tasks.artifacts import ImageArtifact, SparseModel
 from tasks.geometry import look_at
 from tests.conftest import cli, manifest
 from tests.engine import toy
-
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-CHROMEDRIVER = "/usr/bin/chromedriver"
-
 
 # ------------------------------------------------------------------------------------------
 # Helpers
@@ -506,28 +501,6 @@ def test_sweep_plots_a_second_parameter_as_lines_and_categories(tmp_path):
 # ------------------------------------------------------------------------------------------
 # Headless Chromium: no console errors, every picture loads
 # ------------------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def browser():
-    if CHROMIUM is None or not Path(CHROMEDRIVER).exists():
-        pytest.skip(
-            "chromium / chromedriver not installed "
-            "(apt-get install -y chromium chromium-driver; .ci/run does it)"
-        )
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"):
-        opts.add_argument(arg)
-    opts.add_argument("--window-size=1400,1000")
-    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    # The system chromedriver: selenium-manager never downloads anything.
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
-    yield driver
-    driver.quit()
 
 
 def open_page(driver, path: Path) -> tuple[list[str], list[dict]]:

@@ -181,7 +181,7 @@ DENSE = ["views=default", "densify=planesweep", "fuse=depth"]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sfm", ["colmap", "known_poses"])
+@pytest.mark.parametrize("sfm", ["known_poses"])  # sfm=colmap: tests/test_e2e_full.py
 def test_indoor_textured_fscore_and_accuracy(tmp_path_factory, sfm):
     from tests.conftest import cli, manifest, metrics
 
