@@ -615,54 +615,68 @@ def export_metrics(metrics: Metrics, run_dir: Path) -> dict:
     return {}  # merged into metrics.json by the engine
 
 
-def plan_depth(cfg: dict, g) -> dict:
-    """``fuse.points`` over the filtered depth maps, then ``dense.metrics``."""
-    p = _params({k: v for k, v in cfg.items() if k in DEFAULT_PARAMS})
+def plan_mvs_inputs(g, option: str) -> dict:
+    """The densify stage's depth maps and what fusing them reads, for ``fuse=<option>``.
+
+    Returns ``{"depth_maps", "names", "images" (ingest nodes of the maps' views), "model",
+    "selection", "meta", "renders" (the built-in scene's renders of those views, or [])}``.
+    """
+    from pipeline.graph import PlanError
+
     dense = g.stage("densify")
     if "depth_maps" not in dense or "names" not in dense:
-        from pipeline.graph import PlanError
-
         raise PlanError(
-            "fuse=depth fuses depth maps: it needs a densify option that makes them "
+            f"fuse={option} fuses MVS depth maps: it needs a densify option that makes them "
             "(densify=planesweep)"
         )
-    model = g.stage("sfm")["model"]
     ingest = g.stage("ingest")
-    depth_maps = dense["depth_maps"]
     names = list(dense["names"])
     images = {im.label[len("ingest.image[") : -1]: im for im in ingest["images"]}
-    selection = dense.get("selection") or g.stage("views")["selection"]
-    cloud = g.task(
+    renders = g.stage("dataset").get("renders") or []
+    by_name = {r.label[len("dataset.render[") : -1]: r for r in renders}
+    return {
+        "depth_maps": dense["depth_maps"],
+        "names": names,
+        "images": [images[n] for n in names],
+        "model": g.stage("sfm")["model"],
+        "selection": dense.get("selection") or g.stage("views")["selection"],
+        "meta": ingest["meta"],
+        "renders": [by_name[n] for n in names if n in by_name],
+    }
+
+
+def plan_points(g, p: dict, mvs: dict, exports=None):
+    """The ``fuse.points`` task over ``plan_mvs_inputs``'s maps (one key for every option)."""
+    return g.task(
         _points_task,
         name="fuse.points",
         version=VERSION["points"],
         params={k: p[k] for k in FUSE_KEYS},
-        inputs={
-            "depth_maps": depth_maps,
-            "images": [images[n] for n in names],
-            "model": model,
-            "selection": selection,
-        },
-        exports=export_cloud,
-        describes=f"{len(depth_maps)} depth maps",
+        inputs={k: mvs[k] for k in ("depth_maps", "images", "model", "selection")},
+        exports=exports,
+        describes=f"{len(mvs['depth_maps'])} depth maps",
     )
-    inputs = {
-        "cloud": cloud,
-        "model": model,
-        "meta": ingest["meta"],
-        "selection": selection,
-        "depth_maps": depth_maps,
-    }
-    renders = g.stage("dataset").get("renders")
-    if renders:
-        by_name = {r.label[len("dataset.render[") : -1]: r for r in renders}
-        inputs["renders"] = [by_name[n] for n in names if n in by_name]
+
+
+def metrics_inputs(mvs: dict) -> dict:
+    """Inputs of ``dense.metrics`` besides the cloud."""
+    out = {k: mvs[k] for k in ("model", "meta", "selection", "depth_maps")}
+    if mvs["renders"]:
+        out["renders"] = mvs["renders"]
+    return out
+
+
+def plan_depth(cfg: dict, g) -> dict:
+    """``fuse.points`` over the filtered depth maps, then ``dense.metrics``."""
+    p = _params({k: v for k, v in cfg.items() if k in DEFAULT_PARAMS})
+    mvs = plan_mvs_inputs(g, "depth")
+    cloud = plan_points(g, p, mvs, exports=export_cloud)
     metrics = g.task(
         _metrics_task,
         name="dense.metrics",
         version=VERSION["metrics"],
         params={k: p[k] for k in EVAL_KEYS},
-        inputs=inputs,
+        inputs={"cloud": cloud, **metrics_inputs(mvs)},
         exports=export_metrics,
         describes="fused point cloud",
     )

@@ -755,33 +755,11 @@ def plan_hybrid(cfg: dict, g) -> dict:
             "is in use: add depth_camera=default and/or stereo=sgbm (and leave "
             "fuse.use_depth_camera / fuse.use_stereo at auto or true)"
         )
-    dense = g.stage("densify")
-    if "depth_maps" not in dense or "names" not in dense:
-        raise PlanError(
-            "fuse=hybrid starts from MVS depth maps: it needs a densify option that makes "
-            "them (densify=planesweep)"
-        )
-    model = g.stage("sfm")["model"]
+    mvs_plan = fuse.plan_mvs_inputs(g, "hybrid")
+    depth_maps, model, selection = (mvs_plan[k] for k in ("depth_maps", "model", "selection"))
     ingest = g.stage("ingest")
-    depth_maps = dense["depth_maps"]
-    names = list(dense["names"])
-    images = {im.label[len("ingest.image[") : -1]: im for im in ingest["images"]}
-    selection = dense.get("selection") or g.stage("views")["selection"]
-    mvs_inputs = {
-        "depth_maps": depth_maps,
-        "images": [images[n] for n in names],
-        "model": model,
-        "selection": selection,
-    }
     # fuse=depth's own task: the same key, so the MVS cloud is shared with fuse=depth runs
-    mvs = g.task(
-        fuse._points_task,
-        name="fuse.points",
-        version=fuse.VERSION["points"],
-        params={k: p[k] for k in fuse.FUSE_KEYS},
-        inputs=mvs_inputs,
-        describes=f"{len(depth_maps)} depth maps",
-    )
+    mvs = fuse.plan_points(g, p, mvs_plan)
     inputs = {
         "mvs": mvs,
         "depth_maps": depth_maps,
@@ -820,16 +798,7 @@ def plan_hybrid(cfg: dict, g) -> dict:
         exports=export_cloud,
         describes=f"MVS cloud of {len(depth_maps)} depth maps + " + ", ".join(described),
     )
-    m_inputs = {
-        "model": model,
-        "meta": ingest["meta"],
-        "selection": selection,
-        "depth_maps": depth_maps,
-    }
-    renders = g.stage("dataset").get("renders")
-    if renders:
-        by_name = {r.label[len("dataset.render[") : -1]: r for r in renders}
-        m_inputs["renders"] = [by_name[n] for n in names if n in by_name]
+    m_inputs = fuse.metrics_inputs(mvs_plan)
     eval_params = {k: p[k] for k in EVAL_KEYS}
     if p["compare_mvs"]:
         # fuse=depth's dense.metrics (same key): the MVS-only figures beside the hybrid ones
