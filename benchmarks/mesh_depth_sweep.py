@@ -6,10 +6,11 @@ Usage (from the repository root)::
     .venv/bin/python benchmarks/mesh_depth_sweep.py --experiment indoor_hybrid --depths 8 9
 
 Drives the pipeline as a user does: one Hydra sweep ``python -m pipeline -m
-+experiment=<experiment> depth_camera=default mesh=poisson measure=default
-mesh.depth=7,8,9,10`` on the shared cache (``outputs/cache``), so everything upstream of the
-mesh is computed once (or taken from the cache) and each sweep point computes only
-``mesh.*`` and ``measure.*``.  Then, per depth, it reads the sweep point's ``run.json``,
++experiment=<experiment> mesh=poisson measure=default mesh.depth=7,8,9,10``
+(for ``indoor``, the whole job, also ``~texture ~evaluate``) on the shared cache
+(``outputs/cache``), so everything upstream of the mesh is computed once (or taken from the
+cache) and each sweep point computes only ``mesh.*`` and ``measure.*``.  Then, per depth, it
+reads the sweep point's ``run.json``,
 ``metrics.json`` and ``measurements.json`` and prints one row per depth: the relative volume
 error of each ground-truth object (``-`` where the volume is absent: open mesh), the worst
 dimension and area errors over box / cylinder / sphere, the mesh's faces and the seconds of
@@ -43,8 +44,8 @@ def run_sweep(experiment: str, depths: list[int], sweep_dir: Path, extra: list[s
         f"hydra.sweep.dir={sweep_dir}",
         *extra,
     ]
-    if experiment == "indoor":
-        cmd.insert(5, "depth_camera=default")  # the metric scale of the SfM model
+    if experiment == "indoor":  # the whole job: leave out what does not read the mesh depth's
+        cmd[5:5] = ["~texture", "~evaluate"]  # effect on the measurements (texture, held out)
     print("$", " ".join(cmd[1:]), flush=True)
     t0 = time.perf_counter()
     proc = subprocess.run(
