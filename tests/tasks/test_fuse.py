@@ -180,40 +180,7 @@ def test_dense_metrics_in_metres_after_alignment():
 DENSE = ["views=default", "densify=planesweep", "fuse=depth"]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("sfm", ["known_poses"])  # sfm=colmap: tests/test_e2e_full.py
-def test_indoor_textured_fscore_and_accuracy(tmp_path_factory, sfm):
-    from tests.conftest import cli, manifest, metrics
-
-    cache = tmp_path_factory.getbasetemp() / "dense_cache"  # scene and SfM once per session
-    run_dir = tmp_path_factory.mktemp(f"indoor_{sfm}")
-    t0 = time.perf_counter()
-    cli(
-        "+experiment=indoor_dense",
-        f"sfm={sfm}",
-        *DENSE,
-        f"hydra.run.dir={run_dir}",
-        f"cache.root={cache}",
-    )
-    seconds = time.perf_counter() - t0
-    m = metrics(run_dir)
-    dense_s = sum(
-        t["seconds"]
-        for t in manifest(run_dir)["tasks"]
-        if t["task"].startswith(("densify.", "fuse.", "views."))
-    )
-    print(
-        f"\nindoor sfm={sfm}: textured F={m['dense.textured.fscore']:.3f} "
-        f"acc_med={1000 * m['dense.textured.accuracy_median_m']:.2f} mm "
-        f"compl={m['dense.textured.completeness']:.3f} points={m['dense.points']} "
-        f"AbsRel={m['dense.depth_absrel']:.4f} run {seconds:.0f} s, "
-        f"dense task-seconds {dense_s:.0f}"
-    )
-    assert m["dense.textured.fscore"] >= 0.85
-    assert m["dense.textured.accuracy_median_m"] <= 0.002
-    for obj in ("box", "cylinder", "sphere"):
-        assert m[f"dense.{obj}.fscore"] >= 0.85, obj
-    assert (run_dir / "dense.ply").is_file()
+# The indoor scene's dense figures (sfm=colmap, 4 views held out): tests/test_e2e_full.py.
 
 
 def _temple_cloud(run_dir):
