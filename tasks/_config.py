@@ -46,3 +46,9 @@ def with_defaults(defaults: dict, params: dict | None, stage: str) -> dict:
     if unknown:
         raise ValueError(f"unknown {stage} params {unknown}; known: {sorted(defaults)}")
     return {**defaults, **params}
+
+
+def configured(g, stage: str) -> bool:
+    """Whether the run configures stage ``stage`` (its config section names a planner)."""
+    section = (getattr(g, "config", None) or {}).get(stage)
+    return isinstance(section, dict) and bool(section.get("impl"))

@@ -86,7 +86,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tasks._config import schema, with_defaults
+from tasks._config import configured, schema, with_defaults
 from tasks.artifacts import (
     ImageArtifact,
     InputError,
@@ -1104,8 +1104,7 @@ def plan_pmvs(cfg: dict, g) -> dict:
     model = sfm["model"]
     ing = g.stage("ingest")
     images = {im.label[len("ingest.image[") : -1]: im for im in ing["images"]}
-    views_cfg = g.config.get("views")
-    if isinstance(views_cfg, dict) and views_cfg.get("impl"):
+    if configured(g, "views"):
         sel_node = g.stage("views")["selection"]
     else:
         sel_node = g.task(

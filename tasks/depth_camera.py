@@ -73,7 +73,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks._config import schema, with_defaults
+from tasks._config import configured, schema, with_defaults
 from tasks.artifacts import Artifact, DatasetMeta, DepthMap, InputError, Metrics, SparseModel
 from tasks.geometry import compose, umeyama
 
@@ -724,8 +724,7 @@ def plan_depth_camera(cfg: dict, g) -> dict:
     sources = depth_sources(g)
     filtered = plan_filter(g, p)
     meta = g.stage("ingest")["meta"]
-    sfm_cfg = g.config.get("sfm")
-    has_sfm = isinstance(sfm_cfg, dict) and bool(sfm_cfg.get("impl"))
+    has_sfm = configured(g, "sfm")
     model = g.stage("sfm")["model"] if has_sfm else None
     if p["registration"] == "sfm" and model is None:
         raise InputError("depth_camera.registration=sfm needs an sfm stage (set sfm=colmap)")

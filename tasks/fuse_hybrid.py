@@ -96,7 +96,7 @@ from pathlib import Path
 import numpy as np
 
 from tasks import fuse
-from tasks._config import schema, with_defaults
+from tasks._config import configured, schema, with_defaults
 from tasks.artifacts import DatasetMeta, DepthMap, InputError, Metrics, PointCloud, SparseModel
 
 log = logging.getLogger(__name__)
@@ -712,8 +712,7 @@ def _metrics_task(
     renders: list | None = None,
     mvs_metrics: Metrics | None = None,
 ) -> Metrics:
-    gt = {r.name: r.depth_z_m for r in renders} if renders else None
-    values = fuse.dense_metrics(cloud, model, meta, depth_maps, gt, params, selection)
+    values = fuse._metrics_task(params, cloud, model, meta, selection, depth_maps, renders).values
     values.update(source_shares(cloud))
     if mvs_metrics is not None:
         for k, v in mvs_metrics.values.items():
@@ -727,19 +726,14 @@ def export_cloud(cloud: PointCloud, run_dir: Path) -> dict:
     return {"dense": "dense.ply"}
 
 
-def _configured(g, stage: str) -> bool:
-    section = g.config.get(stage)
-    return isinstance(section, dict) and bool(section.get("impl"))
-
-
 def _use(p: dict, key: str, g, stage: str, option: str) -> bool:
     from pipeline.graph import PlanError
 
     if p[key] == "false":
         return False
-    if p[key] == "true" and not _configured(g, stage):
+    if p[key] == "true" and not configured(g, stage):
         raise PlanError(f"fuse.{key}=true but no {stage} stage is configured (add {option})")
-    return _configured(g, stage)
+    return configured(g, stage)
 
 
 def plan_hybrid(cfg: dict, g) -> dict:

@@ -55,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks._config import schema
+from tasks._config import configured, schema
 from tasks.artifacts import Artifact, InputError
 
 log = logging.getLogger(__name__)
@@ -377,9 +377,8 @@ def plan_tsdf(cfg: dict, g) -> dict:
         raise InputError(f"unknown fuse=tsdf params {unknown}; known: {list(DEFAULT_PARAMS)}")
     if int(p["chunk_frames"]) < 1:
         raise InputError(f"fuse.chunk_frames={p['chunk_frames']} but expected >= 1")
-    dc_cfg = g.config.get("depth_camera")
     scale = None
-    if isinstance(dc_cfg, dict) and dc_cfg.get("impl"):
+    if configured(g, "depth_camera"):
         dc = g.stage("depth_camera")
         frames = dc["frames"]
         scale = None if dc.get("metric") else dc["scale"]  # metres: no conversion needed
@@ -423,8 +422,7 @@ def plan_tsdf(cfg: dict, g) -> dict:
     out = {"chunks": chunks, "surface": surface}
     if g.stage("dataset").get("renders"):  # the built-in scene: score the mesh
         model = None
-        sfm_cfg = g.config.get("sfm")
-        if scale is not None and isinstance(sfm_cfg, dict) and sfm_cfg.get("impl"):
+        if scale is not None and configured(g, "sfm"):
             model = g.stage("sfm")["model"]
         out["metrics"] = g.task(
             metrics_task,

@@ -145,7 +145,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks._config import schema, with_defaults
+from tasks._config import configured, schema, with_defaults
 from tasks.artifacts import Artifact, DatasetMeta, InputError, Metrics, SparseModel, TriangleMesh
 
 log = logging.getLogger(__name__)
@@ -1630,11 +1630,6 @@ def _metrics_task(params: dict, measurements: Measurements, meta: DatasetMeta) -
     return Metrics(values=gt_metrics(measurements, meta))
 
 
-def _configured(g, name: str) -> bool:
-    section = g.config.get(name)
-    return isinstance(section, dict) and bool(section.get("impl"))
-
-
 def plan_default(cfg: dict, g) -> dict:
     """``measure.objects`` on the scene mesh, then ``measure.metrics`` where there is GT."""
     p = resolve_params({k: v for k, v in cfg.items() if k in DEFAULT_PARAMS})
@@ -1644,9 +1639,9 @@ def plan_default(cfg: dict, g) -> dict:
 
         raise PlanError("measure needs a mesh: set mesh=<option> (e.g. mesh=poisson)")
     inputs = {"mesh": mesh["mesh"], "meta": g.stage("ingest")["meta"]}
-    if _configured(g, "sfm"):
+    if configured(g, "sfm"):
         inputs["model"] = g.stage("sfm")["model"]
-    if _configured(g, "depth_camera"):
+    if configured(g, "depth_camera"):
         inputs["scale"] = g.stage("depth_camera")["scale"]
     objects = g.task(
         _objects_task,

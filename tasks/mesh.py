@@ -124,7 +124,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks._config import schema, with_defaults
+from tasks._config import configured, schema, with_defaults
 from tasks.artifacts import (
     Artifact,
     DatasetMeta,
@@ -1495,19 +1495,14 @@ def _views_task(params: dict, mesh: TriangleMesh, model: SparseModel) -> MeshVie
     return mesh_views(mesh, model, int(params["render_views"]), int(params["render_width"]))
 
 
-def _configured(g, name: str) -> bool:
-    section = g.config.get(name)
-    return isinstance(section, dict) and bool(section.get("impl"))
-
-
 def _common_inputs(g) -> dict:
     """SfM model and view selection (roi) where the run has them."""
     out = {}
-    if _configured(g, "sfm"):
+    if configured(g, "sfm"):
         out["model"] = g.stage("sfm")["model"]
-    if _configured(g, "views"):
+    if configured(g, "views"):
         out["selection"] = g.stage("views")["selection"]
-    elif _configured(g, "densify") and g.stage("densify").get("selection") is not None:
+    elif configured(g, "densify") and g.stage("densify").get("selection") is not None:
         out["selection"] = g.stage("densify")["selection"]
     return out
 
@@ -1515,7 +1510,7 @@ def _common_inputs(g) -> dict:
 def _cloud_node(g, option: str):
     from pipeline.graph import PlanError
 
-    if _configured(g, "fuse"):
+    if configured(g, "fuse"):
         fused = g.stage("fuse")
         if "cloud" in fused:
             return fused["cloud"]
@@ -1523,7 +1518,7 @@ def _cloud_node(g, option: str):
             f"mesh={option} meshes a point cloud, but fuse={g.config['fuse']['impl']} makes "
             "none (use fuse=depth; fuse=tsdf already makes a mesh)"
         )
-    if _configured(g, "densify") and "cloud" in g.stage("densify"):
+    if configured(g, "densify") and "cloud" in g.stage("densify"):
         return g.stage("densify")["cloud"]
     raise PlanError(
         f"mesh={option} meshes a point cloud: configure fuse=depth (with densify=planesweep) "
@@ -1607,11 +1602,11 @@ def plan_delaunay(cfg: dict, g) -> dict:
     if source not in ("auto", "densify", "depth_camera"):
         raise PlanError(f"mesh.source={source!r}: use auto, densify or depth_camera")
     maps, names = None, []
-    if source in ("auto", "densify") and _configured(g, "densify"):
+    if source in ("auto", "densify") and configured(g, "densify"):
         dense = g.stage("densify")
         if "depth_maps" in dense:
             maps, names = dense["depth_maps"], list(dense["names"])
-    if maps is None and source in ("auto", "depth_camera") and _configured(g, "depth_camera"):
+    if maps is None and source in ("auto", "depth_camera") and configured(g, "depth_camera"):
         dc = g.stage("depth_camera")
         maps = dc["frames"]
         names = [v["name"] for v in g.stage("dataset").get("views", [])][: len(maps)]

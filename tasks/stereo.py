@@ -57,7 +57,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tasks._config import schema, with_defaults
+from tasks._config import configured, schema, with_defaults
 from tasks.artifacts import Artifact, InputError, Metrics
 
 log = logging.getLogger(__name__)
@@ -1108,7 +1108,7 @@ def plan_sgbm(cfg: dict, g) -> dict:
     if pairs:
         return {"depths": depths, "metrics": metrics}
     out = {"depths": depths, "metrics": metrics}
-    if _configured(g, "ingest"):  # the built-in scene's ground-truth mesh, per object
+    if configured(g, "ingest"):  # the built-in scene's ground-truth mesh, per object
         out["cloud_metrics"] = g.task(
             _cloud_metrics_task,
             name="stereo.cloud_metrics",
@@ -1119,9 +1119,3 @@ def plan_sgbm(cfg: dict, g) -> dict:
             describes=f"{len(depths)} stereo depth maps vs the ground-truth mesh",
         )
     return out
-
-
-def _configured(g, stage: str) -> bool:
-    config = getattr(g, "config", None) or {}
-    section = config.get(stage)
-    return isinstance(section, dict) and bool(section.get("impl"))
