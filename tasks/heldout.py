@@ -11,8 +11,10 @@ Writes
     * ``heldout.view[<view>]``: a :class:`HeldoutView` per held-out view, exported as
       ``heldout/<view>.png``: render | photo | error image side by side;
     * ``heldout.metrics``: :class:`~tasks.artifacts.Metrics` ``heldout.psnr`` (also
-      ``heldout.psnr_db``, the name DESIGN.md lists), ``heldout.ssim``, ``heldout.coverage``
-      (means over the views) and the same per view, ``heldout.<view>.psnr_db`` ...
+      ``heldout.psnr_db``, the name DESIGN.md lists), ``heldout.ssim``, ``heldout.coverage``,
+      ``heldout.psnr_mesh``, ``heldout.ssim_mesh``, ``heldout.mesh_coverage`` (means over
+      the views) and per view ``heldout.<view>.psnr_db``, ``.ssim``, ``.coverage``,
+      ``.psnr_mesh_db``.
 
 Rendering (no GPU): open3d ``RaycastingScene`` casts ``supersample`` x ``supersample`` rays
 through every pixel of the held-out camera (their colours averaged, as a camera pixel integrates
@@ -20,8 +22,13 @@ over its area; a pixel is covered when all its rays meet textured faces); the hi
 barycentric coordinates give the texture position (``corner_px`` interpolated, bilinear lookup
 in the atlas) or the colour (vertex colours interpolated).  The photo is undistorted with the
 SfM camera (the texture stage's images are too).  Covered pixels: those where the mesh is hit
-by faces that have a texture (faces no view saw show ``empty_color`` and are left out;
-``heldout.mesh_coverage`` counts every pixel the mesh is hit in).
+by faces that have a texture (faces no view saw show ``empty_color`` and are left out).
+That pixel set depends on the texture method and its settings (a setting that leaves more
+faces untextured drops pixels, often the hard ones, and gains PSNR), so the same figures are
+also computed over every pixel the mesh covers (all rays of the pixel meet the mesh; faces
+no view saw in their ``empty_color``, as a viewer shows them): ``heldout.psnr_mesh``,
+``heldout.ssim_mesh`` and ``heldout.mesh_coverage``, the same pixels for every texture of
+one mesh, the figures to compare texture settings by.
 PSNR = 10 log10(255^2 / MSE) over the covered pixels' RGB values (both images 8-bit); SSIM:
 ``skimage.metrics.structural_similarity`` (RGB, 7 x 7 windows, data range 255) of the photo and
 the render whose uncovered pixels are filled with the photo's, averaged over the covered
@@ -49,7 +56,7 @@ DEFAULT_PARAMS: dict = {
     "supersample": 2,
 }
 
-VERSION = {"view": "1", "metrics": "1"}
+VERSION = {"view": "2", "metrics": "2"}
 
 
 def _params(params: dict | None) -> dict:
@@ -67,7 +74,9 @@ class HeldoutView(Artifact):
     psnr_db: float = float("nan")  # over covered pixels
     ssim: float = float("nan")  # mean SSIM over covered pixels
     coverage: float = float("nan")  # covered (textured) share of the image
-    mesh_coverage: float = float("nan")  # share of the image the mesh covers at all
+    mesh_coverage: float = float("nan")  # share of the image the mesh covers (all rays hit)
+    psnr_mesh_db: float = float("nan")  # over the pixels the mesh covers, unseen faces included
+    ssim_mesh: float = float("nan")  # mean SSIM over the same pixels
     pixels: int = 0  # covered pixels
     problem: str = ""  # why the view could not be evaluated ("" when it was)
 
@@ -78,13 +87,20 @@ class HeldoutView(Artifact):
 
 
 def render_textured(
-    tm: TexturedMesh, K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int
+    tm: TexturedMesh,
+    K: np.ndarray,
+    cam_from_world: np.ndarray,
+    width: int,
+    height: int,
+    unseen: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render a textured mesh at a camera (model frame, our pixel convention).
 
     Returns ``(rgb (H, W, 3) uint8, covered (H, W) bool, hit (H, W) bool)``: ``hit`` where a
     ray meets the mesh, ``covered`` where it meets a face whose colour comes from the views
     (``face_seen``; faces showing ``empty_color`` are not covered); uncovered pixels are black.
+    ``unseen=True``: what a viewer shows, faces no view saw in their ``empty_color`` too
+    (``rgb`` is then set on every ``hit`` pixel; ``covered`` is unchanged).
     """
     import cv2
 
@@ -130,7 +146,8 @@ def render_textured(
     rgb[hit] = col
     covered = np.zeros((height, width), bool)
     covered[hit] = covered_faces[f]
-    rgb[~covered] = 0
+    if not unseen:
+        rgb[~covered] = 0
     return rgb, covered, hit
 
 
@@ -141,27 +158,35 @@ def render_supersampled(
     width: int,
     height: int,
     supersample: int = 1,
+    unseen: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`render_textured` with ``supersample`` x ``supersample`` rays per pixel, averaged.
 
     ``covered``: every ray of the pixel meets a textured face; ``hit``: any ray meets the mesh.
+    ``unseen=True``: ``rgb`` is set (faces no view saw in ``empty_color``) on the pixels
+    where every ray meets the mesh, ``hit`` becomes that mask (the pixels the mesh covers).
     """
     s = int(supersample)
     if s < 1:
         raise ValueError(f"supersample={supersample} but expected >= 1")
     if s == 1:
-        return render_textured(tm, K, cam_from_world, width, height)
+        rgb, cov, hit = render_textured(tm, K, cam_from_world, width, height, unseen)
+        if unseen:
+            rgb[~hit] = 0
+        return rgb, cov, hit
     Ks = np.array(K, np.float64, copy=True)
     Ks[0, 0] *= s
     Ks[1, 1] *= s
     Ks[0, 2] = (K[0, 2] + 0.5) * s - 0.5  # pixel centres: see tasks.geometry
     Ks[1, 2] = (K[1, 2] + 0.5) * s - 0.5
-    rgb, cov, hit = render_textured(tm, Ks, cam_from_world, width * s, height * s)
+    rgb, cov, hit = render_textured(tm, Ks, cam_from_world, width * s, height * s, unseen)
     total = rgb.astype(np.float32).reshape(height, s, width, s, 3).sum(axis=(1, 3))
     covered = cov.reshape(height, s, width, s).all(axis=(1, 3))
+    hit = hit.reshape(height, s, width, s)
+    shown = hit.all(axis=(1, 3)) if unseen else covered
     out = np.zeros((height, width, 3), np.uint8)
-    out[covered] = np.clip(np.rint(total[covered] / (s * s)), 0, 255).astype(np.uint8)
-    return out, covered, hit.reshape(height, s, width, s).any(axis=(1, 3))
+    out[shown] = np.clip(np.rint(total[shown] / (s * s)), 0, 255).astype(np.uint8)
+    return out, covered, (shown if unseen else hit.any(axis=(1, 3)))
 
 
 def compare(
@@ -225,10 +250,12 @@ def evaluate_view(
     dist = np.asarray(model.dist)[i] if len(model.dist) else None
     photo = undistort_rgb(np.asarray(image.rgb), K, dist)
     h, w = photo.shape[:2]
-    render, covered, hit = render_supersampled(
-        tm, K, np.asarray(model.cam_from_world[i]), w, h, int(p["supersample"])
+    shown, covered, on_mesh = render_supersampled(
+        tm, K, np.asarray(model.cam_from_world[i]), w, h, int(p["supersample"]), unseen=True
     )
+    render = np.where(covered[..., None], shown, 0).astype(np.uint8)
     m = compare(render, photo, covered, int(p["ssim_window"]))
+    m_mesh = compare(shown, photo, on_mesh, int(p["ssim_window"]))
     log.info(
         "heldout %s: PSNR %.2f dB, SSIM %.3f, coverage %.1f%%",
         name,
@@ -242,7 +269,9 @@ def evaluate_view(
         psnr_db=m["psnr_db"],
         ssim=m["ssim"],
         coverage=m["coverage"],
-        mesh_coverage=float(hit.mean()),
+        mesh_coverage=m_mesh["coverage"],
+        psnr_mesh_db=m_mesh["psnr_db"],
+        ssim_mesh=m_mesh["ssim"],
         pixels=m["pixels"],
     )
 
@@ -257,6 +286,7 @@ def heldout_metrics(views: list[HeldoutView]) -> dict:
         out[f"heldout.{v.name}.psnr_db"] = v.psnr_db
         out[f"heldout.{v.name}.ssim"] = v.ssim
         out[f"heldout.{v.name}.coverage"] = v.coverage
+        out[f"heldout.{v.name}.psnr_mesh_db"] = v.psnr_mesh_db
     out["heldout.views"] = len(done)
     out["heldout.views_skipped"] = len(views) - len(done)
     if done:
@@ -266,6 +296,8 @@ def heldout_metrics(views: list[HeldoutView]) -> dict:
         out["heldout.ssim"] = float(np.mean([v.ssim for v in done]))
         out["heldout.coverage"] = float(np.mean([v.coverage for v in done]))
         out["heldout.mesh_coverage"] = float(np.mean([v.mesh_coverage for v in done]))
+        out["heldout.psnr_mesh"] = float(np.mean([v.psnr_mesh_db for v in done]))
+        out["heldout.ssim_mesh"] = float(np.mean([v.ssim_mesh for v in done]))
     return out
 
 

@@ -127,11 +127,13 @@ def test_mrf_texture_at_held_out_views(full):
     print(
         f"\nheld out: MRF {m['heldout.psnr']:.2f} dB SSIM {m['heldout.ssim']:.3f}, vertex "
         f"{v['heldout.psnr']:.2f} dB SSIM {v['heldout.ssim']:.3f}, coverage "
-        f"{m['heldout.coverage']:.3f}"
+        f"{m['heldout.coverage']:.3f}; all mesh pixels MRF {m['heldout.psnr_mesh']:.2f} dB, "
+        f"vertex {v['heldout.psnr_mesh']:.2f} dB"
     )
     assert m["heldout.views"] == 4 and m["heldout.coverage"] > 0.3
     assert m["heldout.psnr"] >= 28.0
     assert m["heldout.psnr"] >= v["heldout.psnr"] + 1.5
+    assert m["heldout.psnr_mesh"] >= v["heldout.psnr_mesh"] + 1.5  # the same pixels for both
     assert m["heldout.ssim"] > v["heldout.ssim"]
 
 

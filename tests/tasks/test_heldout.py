@@ -88,6 +88,42 @@ def test_unseen_faces_are_not_covered():
     assert 0.4 < covered.sum() / hit.sum() < 0.6
 
 
+def test_unseen_faces_are_shown_in_empty_color_on_request():
+    tm = quad_mesh("vertex")
+    tm.face_seen = np.array([True, False])
+    tm.vertex_colors[:] = 200
+    rgb, covered, hit = ho.render_textured(tm, K, FRONT, W, H, unseen=True)
+    assert np.all(rgb[~hit] == 0) and np.all(rgb[hit & ~covered] == 200)
+    for s in (1, 2):
+        shown, cov, on_mesh = ho.render_supersampled(tm, K, FRONT, W, H, s, unseen=True)
+        _, cov_only, _ = ho.render_supersampled(tm, K, FRONT, W, H, s)
+        assert np.array_equal(cov, cov_only) and cov.sum() < on_mesh.sum() <= hit.sum()
+        assert np.all(shown[~on_mesh] == 0) and np.all(shown[on_mesh] == 200)
+
+
+def test_leaving_faces_untextured_does_not_raise_the_mesh_psnr():
+    """Textured-pixel PSNR rises when a face loses its texture; the mesh-pixel PSNR falls."""
+    model = _model(["a"], FRONT)
+    one = {"supersample": 1}
+    full_tm = quad_mesh("vertex")
+    part_tm = quad_mesh("vertex")  # face 1 seen by no view: its own vertex in empty_color
+    part_tm.face_seen = np.array([True, False])
+    part_tm.vertex_colors[3] = part_tm.empty_color
+    truth, _, _ = ho.render_textured(full_tm, K, FRONT, W, H)
+    _, face0, _ = ho.render_textured(part_tm, K, FRONT, W, H)
+    photo = truth.copy()  # differs from the texture on face 1 only
+    photo[~face0] = np.clip(photo[~face0].astype(int) + 20, 0, 255)
+    img = ImageArtifact(name="a", source="x", ok=True, rgb=photo)
+    full = ho.evaluate_view(full_tm, img, model, one)
+    part = ho.evaluate_view(part_tm, img, model, one)
+    assert part.psnr_db == np.inf > full.psnr_db  # fewer covered pixels: a "better" PSNR
+    assert part.coverage < full.coverage and part.mesh_coverage == full.mesh_coverage
+    assert part.psnr_mesh_db < full.psnr_mesh_db == pytest.approx(full.psnr_db)
+    m = ho.heldout_metrics([full])
+    assert m["heldout.psnr_mesh"] == pytest.approx(full.psnr_mesh_db)
+    assert m["heldout.a.psnr_mesh_db"] == full.psnr_mesh_db and "heldout.ssim_mesh" in m
+
+
 def test_compare_known_answers():
     rng = np.random.default_rng(0)
     a = rng.integers(0, 256, (H, W, 3)).astype(np.uint8)
