@@ -80,6 +80,39 @@ def _params(params: dict | None) -> dict:
     return out
 
 
+def _count_or_views(value, option: str, usage: str, names: list, registered, skipped: str):
+    """A view selector: an int count (also as text, from a command line) or a list of names.
+
+    Returns the count, or the indices of the named views that SfM registered (the others are
+    skipped with a warning ending in ``skipped``).  InputError naming ``option`` for unknown
+    names or anything else.
+    """
+    if isinstance(value, str):
+        try:
+            value = int(value)
+        except ValueError:
+            raise InputError(f"{option}={value!r}: {usage}") from None
+    if isinstance(value, int | np.integer) and not isinstance(value, bool):
+        return int(value)
+    if isinstance(value, list | tuple):
+        index = {n: i for i, n in enumerate(names)}
+        unknown = [str(v) for v in value if str(v) not in index]
+        if unknown:
+            raise InputError(
+                f"{option} names {unknown} are not views of the model "
+                f"(e.g. {names[:3]}; {len(names)} views)"
+            )
+        picked = []
+        for v in value:
+            i = index[str(v)]
+            if not registered[i]:
+                log.warning("%s: %s is not registered by sfm; %s", option, v, skipped)
+                continue
+            picked.append(i)
+        return picked
+    raise InputError(f"{option}={value!r}: {usage}")
+
+
 def resolve_subset(subset, names: Sequence[str], registered: np.ndarray) -> np.ndarray:
     """(N,) bool: the views of ``names`` that ``subset`` selects (registered ones only).
 
@@ -93,39 +126,19 @@ def resolve_subset(subset, names: Sequence[str], registered: np.ndarray) -> np.n
     if subset is None or (isinstance(subset, str) and subset.lower() == "all"):
         used[reg_idx] = True
         return used
-    if isinstance(subset, str):  # a count given as text on a command line
-        try:
-            subset = int(subset)
-        except ValueError:
-            raise InputError(
-                f"views.subset={subset!r}: use 'all', a count or a list of view names"
-            ) from None
-    if isinstance(subset, int | np.integer) and not isinstance(subset, bool):
-        count = int(subset)
-        if count < 2:
-            raise InputError(f"views.subset={count}: at least 2 views are needed")
-        if count >= len(reg_idx):
-            used[reg_idx] = True
-            return used
-        pick = np.unique(np.round(np.linspace(0, len(reg_idx) - 1, count)).astype(int))
-        used[reg_idx[pick]] = True
+    usage = "use 'all', a count or a list of view names"
+    picked = _count_or_views(subset, "views.subset", usage, names, registered, "skipped")
+    if isinstance(picked, list):
+        used[picked] = True
         return used
-    if isinstance(subset, list | tuple):
-        index = {n: i for i, n in enumerate(names)}
-        unknown = [str(s) for s in subset if str(s) not in index]
-        if unknown:
-            raise InputError(
-                f"views.subset names {unknown} are not views of the model "
-                f"(e.g. {names[:3]}; {len(names)} views)"
-            )
-        for s in subset:
-            i = index[str(s)]
-            if not registered[i]:
-                log.warning("views.subset: %s is not registered by sfm; skipped", s)
-                continue
-            used[i] = True
+    if picked < 2:
+        raise InputError(f"views.subset={picked}: at least 2 views are needed")
+    if picked >= len(reg_idx):
+        used[reg_idx] = True
         return used
-    raise InputError(f"views.subset={subset!r}: use 'all', a count or a list of view names")
+    pick = np.unique(np.round(np.linspace(0, len(reg_idx) - 1, picked)).astype(int))
+    used[reg_idx[pick]] = True
+    return used
 
 
 def resolve_holdout(holdout, names: Sequence[str], registered: np.ndarray) -> np.ndarray:
@@ -142,49 +155,32 @@ def resolve_holdout(holdout, names: Sequence[str], registered: np.ndarray) -> np
     held = np.zeros(len(names), bool)
     if holdout is None or (isinstance(holdout, str) and holdout.lower() in ("none", "")):
         return held
-    if isinstance(holdout, str):  # a count given as text on a command line
-        try:
-            holdout = int(holdout)
-        except ValueError:
-            raise InputError(
-                f"views.holdout={holdout!r}: use 0 (none), a count or a list of view names"
-            ) from None
-    if isinstance(holdout, int | np.integer) and not isinstance(holdout, bool):
-        k = int(holdout)
-        if k < 0:
-            raise InputError(f"views.holdout={k}: the count must be >= 0")
-        if k == 0:
-            return held
-        if k > len(reg_idx) - 2:
-            raise InputError(
-                f"views.holdout={k}: {len(reg_idx)} views are registered; at least 2 must "
-                "remain for reconstruction"
-            )
-        # evenly spread, centred: positions (j + 1/2) n / k
-        pos = np.floor((np.arange(k) + 0.5) * len(reg_idx) / k).astype(int)
-        held[reg_idx[pos]] = True
-        return held
-    if isinstance(holdout, list | tuple):
-        index = {n: i for i, n in enumerate(names)}
-        unknown = [str(s) for s in holdout if str(s) not in index]
-        if unknown:
-            raise InputError(
-                f"views.holdout names {unknown} are not views of the model "
-                f"(e.g. {names[:3]}; {len(names)} views)"
-            )
-        for s in holdout:
-            i = index[str(s)]
-            if not registered[i]:
-                log.warning("views.holdout: %s is not registered by sfm; it cannot be held out", s)
-                continue
-            held[i] = True
+    usage = "use 0 (none), a count or a list of view names"
+    picked = _count_or_views(
+        holdout, "views.holdout", usage, names, registered, "it cannot be held out"
+    )
+    if isinstance(picked, list):
+        held[picked] = True
         if registered.sum() - held.sum() < 2:
             raise InputError(
                 f"views.holdout={list(holdout)} leaves {int(registered.sum() - held.sum())} "
                 "registered view(s); at least 2 must remain"
             )
         return held
-    raise InputError(f"views.holdout={holdout!r}: use 0 (none), a count or a list of view names")
+    k = picked
+    if k < 0:
+        raise InputError(f"views.holdout={k}: the count must be >= 0")
+    if k == 0:
+        return held
+    if k > len(reg_idx) - 2:
+        raise InputError(
+            f"views.holdout={k}: {len(reg_idx)} views are registered; at least 2 must "
+            "remain for reconstruction"
+        )
+    # evenly spread, centred: positions (j + 1/2) n / k
+    pos = np.floor((np.arange(k) + 0.5) * len(reg_idx) / k).astype(int)
+    held[reg_idx[pos]] = True
+    return held
 
 
 def held_out_of(sel: ViewSelection) -> np.ndarray:
