@@ -93,6 +93,37 @@ def _link_latest(run_dir: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def _record_tasks(manifest: dict, g: GraphBuilder, store: Store, records: dict, failure) -> None:
+    """``manifest["tasks"]``: every planned task with its status (computed, cached, failed,
+    not run) and seconds; ``records`` from the run, plus what ran while planning."""
+    records = dict(records)
+    for key, rec in g.records.items():  # computed while planning: keep that status
+        if rec.get("status") == "computed":
+            records[key] = rec
+    for key, node in g.nodes.items():
+        rec = records.get(key)
+        entry = {"name": node.label, "task": node.name, "stage": node.stage, "key": key}
+        if rec is not None:
+            entry.update(status=rec["status"], seconds=round(rec["seconds"], 4))
+        elif store.exists(key):
+            entry.update(status="cached", seconds=0.0)
+        else:
+            entry.update(
+                status="failed" if failure and failure.key == key else "not run", seconds=0.0
+            )
+        manifest["tasks"].append(entry)
+
+
+def _write_failure(run_dir: Path, manifest: dict, failure: TaskFailed, t0: float) -> None:
+    """error.log (the traceback), report.html and run.json (with the paragraph) of a failure."""
+    (run_dir / "error.log").write_text(failure.tb)
+    manifest["error"] = failure.paragraph()
+    manifest["seconds"] = round(time.perf_counter() - t0, 3)
+    if write_run_report(run_dir, manifest):
+        manifest["exports"]["report"] = "report.html"
+    write_json(run_dir / "run.json", manifest)
+
+
 def run(config: dict, run_dir: Path) -> dict:
     """Run the configured pipeline; returns the manifest written to ``run.json``."""
     run_dir = Path(run_dir)
@@ -117,9 +148,10 @@ def run(config: dict, run_dir: Path) -> dict:
             incomplete = exc.node
     except (PlanError, InputError) as exc:
         raise RunError(f"Cannot build the task graph: {exc}") from exc
-    except TaskFailed as exc:
-        (run_dir / "error.log").write_text(exc.tb)
-        write_run_report(run_dir, {"tasks": [], "config": config, "error": exc.paragraph()})
+    except TaskFailed as exc:  # a task the plan depends on (g.value) failed while planning
+        manifest = {"tasks": [], "exports": {}, "config": config}
+        _record_tasks(manifest, holder["g"], store, {}, exc)
+        _write_failure(run_dir, manifest, exc, t0)
         raise RunError(exc.paragraph()) from exc
     plan_seconds = time.perf_counter() - t0
     log.info("planned %d tasks in %.2f s (cache: %s)", len(g.nodes), plan_seconds, store.url)
@@ -143,28 +175,9 @@ def run(config: dict, run_dir: Path) -> dict:
     except TaskFailed as exc:
         failure = exc
         records = {}
-    for key, rec in g.records.items():  # computed while planning: keep that status
-        if rec.get("status") == "computed":
-            records[key] = rec
-    for key, node in g.nodes.items():
-        rec = records.get(key)
-        entry = {"name": node.label, "task": node.name, "stage": node.stage, "key": key}
-        if rec is not None:
-            entry.update(status=rec["status"], seconds=round(rec["seconds"], 4))
-        elif store.exists(key):
-            entry.update(status="cached", seconds=0.0)
-        else:
-            entry.update(
-                status="failed" if failure and failure.key == key else "not run", seconds=0.0
-            )
-        manifest["tasks"].append(entry)
+    _record_tasks(manifest, g, store, records, failure)
     if failure is not None:
-        (run_dir / "error.log").write_text(failure.tb)
-        manifest["error"] = failure.paragraph()
-        manifest["seconds"] = round(time.perf_counter() - t0, 3)
-        if write_run_report(run_dir, manifest):
-            manifest["exports"]["report"] = "report.html"
-        write_json(run_dir / "run.json", manifest)
+        _write_failure(run_dir, manifest, failure, t0)
         raise RunError(failure.paragraph())
 
     exports, metrics, export_stages = collect_exports(g, store, run_dir)

@@ -417,9 +417,13 @@ def test_failure_while_planning_writes_a_report_too(tmp_path):
     cfg["ingest"] = {"impl": "tests.engine.toy:plan_dynamic", "threshold": 0.5}  # g.value()
     with pytest.raises(RunError, match="refusing on purpose"):
         run(cfg, tmp_path / "r")
-    assert not (tmp_path / "r" / "run.json").exists()  # as before: planning never finished
     text = (tmp_path / "r" / "report.html").read_text()
     assert "The run failed" in text and "refusing on purpose" in text
+    man = manifest(tmp_path / "r")  # run.json too, with the tasks planned so far
+    assert "refusing on purpose" in man["error"] and man["exports"]["report"] == "report.html"
+    status = {t["name"]: t["status"] for t in man["tasks"]}
+    assert "failed" in status.values() and "computed" in status.values()
+    assert (tmp_path / "r" / "error.log").read_text()
 
 
 # ------------------------------------------------------------------------------------------
