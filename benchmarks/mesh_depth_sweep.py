@@ -21,22 +21,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from _sweep import run_pipeline_sweep
+
 OBJECTS = ("box", "cylinder", "sphere", "block")
 MAIN = ("box", "cylinder", "sphere")
 
 
 def run_sweep(experiment: str, depths: list[int], sweep_dir: Path, extra: list[str]) -> float:
-    cmd = [
-        sys.executable,
-        "-m",
-        "pipeline",
-        "-m",
+    overrides = [
         f"+experiment={experiment}",
         "mesh=poisson",
         "measure=default",
@@ -45,16 +40,8 @@ def run_sweep(experiment: str, depths: list[int], sweep_dir: Path, extra: list[s
         *extra,
     ]
     if experiment == "indoor":  # the whole job: leave out what does not read the mesh depth's
-        cmd[5:5] = ["~texture", "~evaluate"]  # effect on the measurements (texture, held out)
-    print("$", " ".join(cmd[1:]), flush=True)
-    t0 = time.perf_counter()
-    proc = subprocess.run(
-        cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
-    if proc.returncode != 0:
-        print(proc.stdout[-4000:])
-        raise SystemExit(f"the sweep failed ({proc.returncode})")
-    return time.perf_counter() - t0
+        overrides[1:1] = ["~texture", "~evaluate"]  # effect on the measurements (texture, ...)
+    return run_pipeline_sweep(overrides)
 
 
 def row(point: Path) -> dict:

@@ -72,7 +72,12 @@ trimesh writes the glTF file.
 Limits: a face must be seen whole by a view to take its texture, and atlas positions are
 interpolated linearly over a face, which is exact only for faces small against their depth:
 meshes with large faces (synthetic ground truth) should be split first
-(:func:`split_long_faces`).
+(:func:`split_long_faces`).  Each face takes one view's image, so the surface must be as smooth
+as the geometry is accurate: on a mesh finer than that (noise as bumps) every view's image
+lands on it differently, and a per-vertex average over the views (``texture=vertex``) scores a
+higher held-out PSNR by blurring.  Mesh a noisy cloud at a lower Poisson depth and decimate
+before texturing (benchmarks/texture_mesh_resolution.py: on the temple, MRF is 0.3 dB behind
+vertex colours at depth 9 / 195k faces and 1.0 dB ahead at depth 8 / 25k).
 
 ``texture=vertex`` (the simple option): each vertex takes the weighted mean colour of the views
 that see it (same visibility test on the vertex, its normal from the faces; weight

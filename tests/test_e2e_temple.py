@@ -1,10 +1,11 @@
 """End to end on real photos: the Middlebury temple ring with its known (metric) cameras.
 
-One chain: 5 of the 47 views held out, plane-sweep depth maps of the other 42 inside the
-README's bounding box, fusion, Poisson (decimated to 200k faces), measurement in metres, MRF
-texture, and the held-out views rendered and compared with their photos; then the texture
-alone varied (``texture=vertex``, ``texture.smoothness=0``), which recomputes only the texture
-and the held-out comparison.
+One chain, ``+experiment=temple``: 5 of the 47 views held out, plane-sweep depth maps of the
+other 42 inside the README's bounding box, fusion, Poisson (octree depth 8, decimated to 25k
+faces), measurement in metres, MRF texture, and the held-out views rendered and compared with
+their photos; then the texture alone varied (``texture=vertex``, ``texture.smoothness=0``),
+which recomputes only the texture and the held-out comparison.  Why depth 8 and 25k faces:
+conf/experiment/temple.yaml and benchmarks/texture_mesh_resolution.py.
 """
 
 from __future__ import annotations
@@ -20,18 +21,7 @@ from tests.tasks.test_fuse import TEMPLE_BOX, _temple_cloud
 
 pytestmark = [pytest.mark.slow, needs_data("temple_ring")]
 
-CHAIN = [
-    "+experiment=temple_known_poses",
-    "views=default",
-    "densify=planesweep",
-    "fuse=depth",
-    "views.holdout=5",
-    "mesh=poisson",
-    "mesh.target_faces=200000",
-    "measure=default",
-    "texture=mrf",
-    "evaluate=heldout",
-]
+CHAIN = ["+experiment=temple"]  # conf/experiment/temple.yaml
 
 
 def _run(tmp, cache, name, *args):
@@ -72,7 +62,7 @@ def test_temple_extents_within_3_percent_of_the_readme_box(temple):
     assert np.all(rel <= 0.03), rel
 
 
-def test_smoothness_shortens_seams_at_little_psnr_cost(temple):
+def test_mrf_beats_vertex_colours_and_smoothness_shortens_seams(temple):
     tmp, cache, run_dir = temple
     mrf = metrics(run_dir)
     vertex_dir, _ = _run(tmp, cache, "vertex", "texture=vertex")
@@ -81,12 +71,18 @@ def test_smoothness_shortens_seams_at_little_psnr_cost(temple):
         computed = {t["task"] for t in manifest(d)["tasks"] if t["status"] == "computed"}
         assert computed <= {"texture.mesh", "texture.metrics", "heldout.view", "heldout.metrics"}
     vertex, flat = metrics(vertex_dir), metrics(flat_dir)
-    print(
-        f"\ntemple 5 held out: mrf {mrf['heldout.psnr']:.2f} dB SSIM {mrf['heldout.ssim']:.3f} "
-        f"seams {mrf['texture.seam_edges']}; vertex {vertex['heldout.psnr']:.2f} dB SSIM "
-        f"{vertex['heldout.ssim']:.3f}; smoothness 0 {flat['heldout.psnr']:.2f} dB seams "
-        f"{flat['texture.seam_edges']}"
-    )
+    for name, m in (("mrf", mrf), ("vertex", vertex), ("smoothness 0", flat)):
+        print(
+            f"\ntemple 5 held out, {name}: {m['heldout.psnr']:.2f} dB SSIM {m['heldout.ssim']:.3f}"
+            f" (coverage {m['heldout.coverage']:.3f}); all mesh pixels {m['heldout.psnr_mesh']:.2f}"
+            f" dB SSIM {m['heldout.ssim_mesh']:.3f}; seams {m.get('texture.seam_edges', '-')}"
+        )
     assert mrf["heldout.views"] == 5 and mrf["heldout.coverage"] > 0.02
+    # MRF beats vertex colours, on its textured pixels and on the pixels both share (the mesh's)
+    assert mrf["heldout.psnr"] > vertex["heldout.psnr"] + 0.3
+    assert mrf["heldout.psnr_mesh"] > vertex["heldout.psnr_mesh"] + 0.3
+    assert mrf["heldout.ssim"] > vertex["heldout.ssim"]
+    # ... and the smoothness term shortens the seams at <= 0.3 dB PSNR
     assert mrf["texture.seam_edges"] < 0.5 * flat["texture.seam_edges"]
     assert mrf["heldout.psnr"] >= flat["heldout.psnr"] - 0.3
+    assert mrf["heldout.psnr_mesh"] >= flat["heldout.psnr_mesh"] - 0.3
