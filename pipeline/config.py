@@ -35,6 +35,11 @@ class ClusterConfig:
     """distributed LocalCluster only."""
     address: Any = None
     """distributed: scheduler address (tcp://host:8786); None starts a LocalCluster."""
+    opencv_threads: Any = 1
+    """Threads OpenCV may use inside one task (``cv2.setNumThreads``).  1 (default): a task's
+    result is bit-identical whatever runs beside it (OpenCV splits its filters into stripes
+    by the threads free at the moment, and float sums then round differently); the tasks
+    themselves run in parallel.  None: OpenCV's own choice (all cores)."""
 
 
 @dataclass

@@ -63,6 +63,7 @@ class TaskSpec:
     describes: str
     store_url: str
     index_entry: dict
+    opencv_threads: int | None = 1  # cluster.opencv_threads
 
 
 _stores: dict[str, Store] = {}
@@ -80,6 +81,20 @@ def _ensure_logging() -> None:
     # Worker processes (multiprocessing, distributed) start without handlers.
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s] %(message)s")
+
+
+_default_opencv_threads: list = []
+
+
+def _set_opencv_threads(n: int | None) -> None:
+    """``cv2.setNumThreads`` for the tasks of this process (see ClusterConfig.opencv_threads)."""
+    import cv2
+
+    if not _default_opencv_threads:
+        _default_opencv_threads.append(cv2.getNumThreads())
+    want = _default_opencv_threads[0] if n is None else int(n)
+    if cv2.getNumThreads() != want:
+        cv2.setNumThreads(want)
 
 
 def _progress_fn(label: str):
@@ -102,6 +117,7 @@ def execute(spec: TaskSpec, *_upstream_records) -> dict:
         log.info("cache hit %s", spec.key)
         return {"key": spec.key, "status": "cached", "seconds": 0.0}
     log.info("computing %s", spec.key)
+    _set_opencv_threads(spec.opencv_threads)
     t0 = time.perf_counter()
     try:
         kwargs = {}
@@ -153,7 +169,9 @@ def index_entry(node: Node, g: GraphBuilder) -> dict:
     }
 
 
-def specs(g: GraphBuilder, store: Store, nodes: list[Node]) -> dict[str, TaskSpec]:
+def specs(
+    g: GraphBuilder, store: Store, nodes: list[Node], opencv_threads: int | None = 1
+) -> dict[str, TaskSpec]:
     out = {}
     for node in nodes:
         key = node.key
@@ -169,13 +187,16 @@ def specs(g: GraphBuilder, store: Store, nodes: list[Node]) -> dict[str, TaskSpe
             describes=node.describes,
             store_url=store.url,
             index_entry=index_entry(node, g),
+            opencv_threads=opencv_threads,
         )
     return out
 
 
-def dask_graph(g: GraphBuilder, store: Store, nodes: list[Node] | None = None) -> dict:
+def dask_graph(
+    g: GraphBuilder, store: Store, nodes: list[Node] | None = None, opencv_threads: int | None = 1
+) -> dict:
     nodes = list(g.nodes.values()) if nodes is None else nodes
-    sp = specs(g, store, nodes)
+    sp = specs(g, store, nodes, opencv_threads)
     return {node.key: (execute, sp[node.key], *[u.key for u in node.upstream()]) for node in nodes}
 
 
@@ -186,7 +207,7 @@ def run_graph(
 
     Raises TaskFailed on the first failure.
     """
-    dsk = dask_graph(g, store, nodes)
+    dsk = dask_graph(g, store, nodes, cluster.get("opencv_threads", 1))
     keys = list(dsk)
     total = len(keys)
     if not keys:

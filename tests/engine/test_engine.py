@@ -212,3 +212,42 @@ def test_data_dependent_plan_computes_what_it_needs_while_planning(tmp_path, cap
     m = run(cfg | {"sfm": cfg["sfm"] | {"threshold": 3.5}}, tmp_path / "r2")
     st = statuses(m)
     assert st["toy.big[1]"] == "computed" and st["toy.big[2]"] == "cached"
+
+
+def _opencv_threads(params: dict):
+    import cv2
+
+    from tasks.artifacts import Metrics
+
+    return Metrics(values={"threads": float(cv2.getNumThreads())})
+
+
+@pytest.mark.parametrize("setting", [1, 2, None])
+def test_tasks_run_with_the_configured_opencv_threads(tmp_path, setting):
+    """cluster.opencv_threads reaches cv2 inside the task (1: results independent of load)."""
+    import cv2
+
+    from pipeline.runner import TaskSpec, _default_opencv_threads, execute
+
+    store = Store(tmp_path / "cache")
+    before = cv2.getNumThreads()
+    try:
+        spec = TaskSpec(
+            key=f"probe-{setting}",
+            name="probe",
+            label="probe",
+            fn=_opencv_threads,
+            version="1",
+            params={},
+            inputs={},
+            files={},
+            describes="probe",
+            store_url=store.url,
+            index_entry={},
+            opencv_threads=setting,
+        )
+        assert execute(spec)["status"] == "computed"
+        got = store.read(spec.key).values["threads"]
+        assert got == (_default_opencv_threads[0] if setting is None else setting)
+    finally:
+        cv2.setNumThreads(before)
