@@ -99,8 +99,11 @@ DEFAULT_PARAMS: dict = {
     "ransac_min_inlier_ratio": 0.25,
     "verify_multiple_models": False,  # verification: look for several motions per pair
     "pairs_per_batch": 0,  # pairs per pycolmap call (progress granularity); 0: max(50, P / 10)
-    "num_threads": -1,  # matching / verification threads; -1: all cores
-    "seed": 0,  # PRNG seed of RANSAC and the mapper (results are reproducible)
+    # matching / verification threads (-1: all cores).  1: bit-reproducible.  With several,
+    # pycolmap's matcher found about half the putative matches on 2 of 265 pairs of the
+    # built-in scene in one of two identical runs (a race inside it); -1 matches ~1.7x faster
+    "num_threads": 1,
+    "seed": 0,  # PRNG seed of RANSAC and the mapper (with one thread: reproducible results)
     # --- mapping (map_incremental / triangulate_known_poses) ------------------------------
     "camera_model": "SIMPLE_RADIAL",  # unknown intrinsics: SIMPLE_PINHOLE, PINHOLE,
     #                                   SIMPLE_RADIAL, RADIAL or OPENCV
