@@ -10,11 +10,10 @@ Drives the pipeline as a user does: one Hydra sweep ``python -m pipeline -m
 (for ``indoor``, the whole job, also ``~texture ~evaluate``) on the shared cache
 (``outputs/cache``), so everything upstream of the mesh is computed once (or taken from the
 cache) and each sweep point computes only ``mesh.*`` and ``measure.*``.  Then, per depth, it
-reads the sweep point's ``run.json``,
-``metrics.json`` and ``measurements.json`` and prints one row per depth: the relative volume
-error of each ground-truth object (``-`` where the volume is absent: open mesh), the worst
-dimension and area errors over box / cylinder / sphere, the mesh's faces and the seconds of
-the ``mesh.*`` and ``measure.*`` tasks of that point.
+reads the sweep point's ``run.json``, ``metrics.json`` and ``measurements.json`` and prints one
+row per depth: the relative volume error of each ground-truth object (``-`` where the volume
+is absent: open mesh), the worst dimension and area errors over box / cylinder / sphere, the
+mesh's faces and the seconds of the ``mesh.*`` and ``measure.*`` tasks of that point.
 """
 
 from __future__ import annotations

@@ -31,9 +31,6 @@ from pathlib import Path
 
 from _sweep import run_pipeline_sweep
 
-TEMPLE = ["+experiment=temple"]
-INDOOR = ["+experiment=indoor"]
-
 
 def run_sweep(base: list[str], depths, faces, sweep_dir: Path, extra: list[str]) -> float:
     return run_pipeline_sweep(
@@ -74,7 +71,7 @@ def main() -> None:
     ap.add_argument("--sweep-dir", default=None)
     ap.add_argument("extra", nargs="*", help="more overrides, e.g. cache.root=/tmp/cache")
     args = ap.parse_args()
-    base = TEMPLE if args.experiment == "temple" else INDOOR
+    base = [f"+experiment={args.experiment}"]
     sweep_dir = Path(args.sweep_dir or f"/tmp/texture_mesh_resolution_{int(time.time())}")
     wall = run_sweep(base, args.depths, args.faces, sweep_dir, args.extra)
     table: dict = {}

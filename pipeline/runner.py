@@ -9,6 +9,7 @@ cluster whose workers share the cache root.
 
 from __future__ import annotations
 
+import functools
 import inspect
 import logging
 import threading
@@ -83,16 +84,19 @@ def _ensure_logging() -> None:
         logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s] %(message)s")
 
 
-_default_opencv_threads: list = []
+@functools.cache
+def _opencv_default_threads() -> int:
+    """OpenCV's own thread count in this process, read before the engine first changes it."""
+    import cv2
+
+    return cv2.getNumThreads()
 
 
 def _set_opencv_threads(n: int | None) -> None:
     """``cv2.setNumThreads`` for the tasks of this process (see ClusterConfig.opencv_threads)."""
     import cv2
 
-    if not _default_opencv_threads:
-        _default_opencv_threads.append(cv2.getNumThreads())
-    want = _default_opencv_threads[0] if n is None else int(n)
+    want = _opencv_default_threads() if n is None else int(n)
     if cv2.getNumThreads() != want:
         cv2.setNumThreads(want)
 

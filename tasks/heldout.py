@@ -169,11 +169,8 @@ def render_supersampled(
     s = int(supersample)
     if s < 1:
         raise ValueError(f"supersample={supersample} but expected >= 1")
-    if s == 1:
-        rgb, cov, hit = render_textured(tm, K, cam_from_world, width, height, unseen)
-        if unseen:
-            rgb[~hit] = 0
-        return rgb, cov, hit
+    if s == 1:  # render_textured leaves the pixels no ray hits black
+        return render_textured(tm, K, cam_from_world, width, height, unseen)
     Ks = np.array(K, np.float64, copy=True)
     Ks[0, 0] *= s
     Ks[1, 1] *= s

@@ -227,7 +227,7 @@ def test_tasks_run_with_the_configured_opencv_threads(tmp_path, setting):
     """cluster.opencv_threads reaches cv2 inside the task (1: results independent of load)."""
     import cv2
 
-    from pipeline.runner import TaskSpec, _default_opencv_threads, execute
+    from pipeline.runner import TaskSpec, _opencv_default_threads, execute
 
     store = Store(tmp_path / "cache")
     before = cv2.getNumThreads()
@@ -248,6 +248,6 @@ def test_tasks_run_with_the_configured_opencv_threads(tmp_path, setting):
         )
         assert execute(spec)["status"] == "computed"
         got = store.read(spec.key).values["threads"]
-        assert got == (_default_opencv_threads[0] if setting is None else setting)
+        assert got == (_opencv_default_threads() if setting is None else setting)
     finally:
         cv2.setNumThreads(before)
