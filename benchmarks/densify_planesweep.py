@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/densify_planesweep.py [--maps 4] [--refine 6]
 
 Renders five views of the built-in indoor scene (reference view_000 and its four ring
-neighbours, ground-truth poses), then times :func:`tasks.densify_planesweep.compute_depth_map`
+neighbours, ground-truth poses), then times :func:`tasks.dense.planesweep.compute_depth_map`
 with the stage's defaults: ``--maps`` maps one after the other (single worker), and the same
 number on a pool of two threads and of two processes (the engine's ``cluster.kind=threads`` /
 ``processes``); seconds per depth map are wall seconds divided by the number of maps.  Peak
@@ -27,16 +27,19 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tasks import densify_planesweep as dp  # noqa: E402
-from tasks import scene  # noqa: E402
+from pipeline.taskdef import defaults  # noqa: E402
+from tasks.datasets import indoor as scene  # noqa: E402
+from tasks.datasets.render import render_view  # noqa: E402
+from tasks.dense import planesweep as dp  # noqa: E402
 
 REF, SOURCES = 0, (1, 23, 2, 22)
 _INPUTS: dict = {}
 
 
 def _inputs(num_depths: int, refine: int) -> dict:
-    sc = scene.build_indoor_scene({"n_views": 24})
-    views = {i: scene.render_view(sc, i, {}) for i in (REF, *SOURCES)}
+    p = scene.resolve_params({"n_views": 24})
+    sc = scene.build_indoor_scene(p)
+    views = {i: render_view(sc, i, p) for i in (REF, *SOURCES)}
     ref = views[REF]
     gt = ref.depth_z_m[np.isfinite(ref.depth_z_m)]
     near, far = np.percentile(gt, [1, 60])  # the table and the objects, as views would give
@@ -45,7 +48,9 @@ def _inputs(num_depths: int, refine: int) -> dict:
         "sources": [(views[i].rgb, views[i].K, views[i].cam_from_world) for i in SOURCES],
         "near": float(near) / 1.15,
         "far": float(far) * 1.15,
-        "params": {"num_depths": num_depths, "refine_iterations": refine},
+        "params": defaults(
+            dp.PlanesweepDensifyConfig, num_depths=num_depths, refine_iterations=refine
+        ),
         "gt": ref.depth_z_m,
     }
 

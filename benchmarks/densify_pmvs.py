@@ -12,16 +12,16 @@ then a pool of 2 processes (the same tasks, so the same patches), then the globa
 Prints patches per second for both, the peak resident memory of the processes and, for the
 indoor scene, the measurement below.
 
-Measurement (minimal, hand-written here because no ``tasks/evaluate.py`` existed when this
+Measurement (minimal, hand-written here because no ``tasks/core/evaluation.py`` existed when this
 was written): the cloud is mapped to the ground-truth frame by the similarity that aligns
-the SfM camera centres to the true ones (:func:`tasks.geometry.umeyama`; the identity for
+the SfM camera centres to the true ones (:func:`tasks.core.geometry.umeyama`; the identity for
 ``sfm=known_poses``) and cut to the scene's region of interest (table and objects).
 Accuracy: distance of every point to the GT mesh (open3d ``RaycastingScene``), points whose
 closest GT triangle belongs to a textureless object excluded.  Completeness: GT surface
 samples (2 per mm^2 ... capped, area-weighted, textured triangles in the region of interest)
 that are seen unoccluded and inside the image by at least 2 cameras; recall = share of them
-within tau of a reconstructed point.  F-score = 2 P R / (P + R) at tau.  When
-``tasks/evaluate.py`` is present its ``cloud_metrics`` is printed too (the project's measure).
+within tau of a reconstructed point.  F-score = 2 P R / (P + R) at tau.  The project's own
+measure, ``cloud_metrics`` of ``tasks/core/evaluation.py``, is printed too.
 
 Measured on the 2-core machine (defaults, known poses, 2026-12-13, quiet moments; CPU time
 is printed because other sessions share the cores):
@@ -50,50 +50,33 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import tasks.dataset  # noqa: E402
-import tasks.scene  # noqa: E402
-import tasks.sfm  # noqa: E402
-import tasks.views  # noqa: E402
+from pipeline.config import compose_config  # noqa: E402
 from pipeline.graph import GraphBuilder  # noqa: E402
 from pipeline.runner import run_graph  # noqa: E402
 from pipeline.store import Store  # noqa: E402
-from tasks import densify_pmvs as pm  # noqa: E402
-from tasks._o3d import import_open3d  # noqa: E402
-from tasks.geometry import camera_center, umeyama  # noqa: E402
+from tasks.core.geometry import camera_center, umeyama  # noqa: E402
+from tasks.core.o3d import import_open3d  # noqa: E402
+from tasks.dense import pmvs as pm  # noqa: E402
 
 TEMPLE_BOX = ([-0.023121, -0.038009, -0.091940], [0.078626, 0.121636, -0.017395])
 
 
 def config(dataset: str, cache: str, n_views: int | None, dens: dict | None = None) -> dict:
-    """Full run config (no Hydra defaults applied): known poses, views, densify=pmvs."""
+    """Full run config (the Hydra defaults of each option): known poses, views, densify=pmvs."""
     if dataset == "indoor":
-        ds = {"impl": "tasks.scene:plan_indoor", **tasks.scene.DEFAULT_PARAMS}
-        if n_views:
-            ds["n_views"] = n_views
+        overrides = ["dataset=indoor", "sfm=known_poses", "views=default", "densify=pmvs"]
+        overrides += [f"dataset.n_views={n_views}"] if n_views else []
     else:
-        ds = {
-            "impl": "tasks.dataset:plan_folder",
-            "path": str(Path(__file__).resolve().parents[2] / "shared/data/temple_ring"),
-            "extensions": tasks.dataset.IMAGE_EXTENSIONS,
-            "calibration": "auto",
-            "calibration_fixed": True,
-            "poses": "auto",
-            "poses_metric": True,
-            "camera_mode": "single",
-            "limit": n_views,
-            "roi_min": TEMPLE_BOX[0],
-            "roi_max": TEMPLE_BOX[1],
-        }
-    sfm = {k: tasks.sfm.DEFAULT_PARAMS[k] for k in tasks.sfm.CONFIG_KEYS}
-    return {
-        "dataset": ds,
-        "ingest": {"impl": "tasks.ingest:plan_ingest", "max_size": None, "min_images": 3},
-        "sfm": {"impl": "tasks.sfm:plan_known_poses", **sfm},
-        "views": {"impl": "tasks.views:plan_views", **tasks.views.DEFAULT_PARAMS},
-        "densify": {"impl": "tasks.densify_pmvs:plan_pmvs", **pm.DEFAULT_PARAMS, **(dens or {})},
-        "cache": {"root": cache},
-        "cluster": {"kind": "threads", "workers": 2},
-    }
+        overrides = ["+experiment=temple_known_poses", "densify=pmvs", "~fuse"]
+    cfg = compose_config(overrides)
+    if dataset != "indoor":
+        data = Path(__file__).resolve().parents[2] / "shared" / "data"
+        cfg["dataset"]["path"] = str(data / "temple_ring")
+        cfg["dataset"]["limit"] = n_views
+    cfg["densify"].update(dens or {})
+    cfg["cache"]["root"] = cache
+    cfg["cluster"] = {"kind": "threads", "workers": 2, "library_threads": 1}
+    return cfg
 
 
 def graph(cfg: dict) -> GraphBuilder:
@@ -220,8 +203,8 @@ def _cpu_seconds() -> float:
 
 
 def measure_evaluate(cloud, model, meta, tau=0.005) -> dict:
-    """The same with ``tasks.evaluate.cloud_metrics`` (the project's measurement)."""
-    from tasks import evaluate as ev
+    """The same with ``tasks.core.evaluation.cloud_metrics`` (the project's measurement)."""
+    from tasks.core import evaluation as ev
 
     s, R, t = ev.similarity_from_cameras(model.cam_from_world, meta.cam_from_world)
     pts = ev.apply_similarity(cloud.points_xyz, s, R, t)
@@ -269,7 +252,7 @@ def main(argv=None) -> None:
     g = graph(cfg)
     t0 = time.perf_counter()
     out = g.stage("densify")
-    nodes = out["patches"]
+    nodes = list(out.patches.values())
     jobs = [(n.params, load_inputs(g, n)) for n in nodes]
     model = jobs[0][1]["model"]
     print(
@@ -292,25 +275,25 @@ def main(argv=None) -> None:
         with open(args.save, "wb") as f:
             pickle.dump(clouds, f)
     t = time.perf_counter()
-    gnode = out["cloud"]
+    gnode = out.cloud
     cloud = pm._pmvs_task(gnode.params, clouds, model)
     tg = time.perf_counter() - t
     print(f"global filter: {len(cloud.points_xyz)} points in {tg:.1f} s")
     self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(f"peak memory: main process {self_mb:.0f} MB, largest worker {child_mb:.0f} MB")
-    pm.write_patches_ply(cloud, Path("/tmp") / f"pmvs_{args.dataset}.ply")
+    pm.export_patches(cloud, Path("/tmp") / f"pmvs_{args.dataset}")
     if args.dataset == "indoor":
-        meta = g.value(g.stage("dataset")["meta"])
+        meta = g.value(g.stage("dataset").meta)
         res = measure(cloud, model, meta)
         for k, v in res.items():
             print(f"  {k}: {v:.4f}" if isinstance(v, float) else f"  {k}: {v}")
         try:
             ev = measure_evaluate(cloud, model, meta)
-        except ImportError:  # no tasks/evaluate.py in this checkout
+        except ImportError:  # no tasks/core/evaluation.py in this checkout
             ev = {}
         if ev:
-            print("tasks.evaluate.cloud_metrics (tau = 5 mm):")
+            print("tasks.core.evaluation.cloud_metrics (tau = 5 mm):")
         for k, v in ev.items():
             print(f"  {k}: {v:.4f}" if isinstance(v, float) else f"  {k}: {v}")
     else:

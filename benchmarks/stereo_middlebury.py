@@ -1,4 +1,4 @@
-"""Stereo on the Middlebury pairs: plain OpenCV SGBM against ``tasks.stereo``, side by side.
+"""Stereo on the Middlebury pairs: plain OpenCV SGBM against ``tasks.dense.stereo``, side by side.
 
     .venv/bin/python benchmarks/stereo_middlebury.py [--data ../shared/data] [--sets teddy,...]
 
@@ -12,7 +12,7 @@ seconds.  Baselines, computed in the same run:
 * ``plain (GT range)`` - the same over 0 .. the ground truth's maximum rounded up to 16 (a
   range a user could not know; it spares tsukuba and venus OpenCV's invalid left band).
 
-``ours`` is :func:`tasks.stereo.compute_disparity` with ``DEFAULT_PARAMS``.  Targets of the
+``ours`` is :func:`tasks.dense.stereo.compute_disparity` with ``DEFAULT_PARAMS``.  Targets of the
 issue (bad1): tsukuba 4.0 %, venus 3.0 %, teddy 14 %, cones 11 %.
 """
 
@@ -31,7 +31,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tasks import stereo  # noqa: E402
+from pipeline.taskdef import defaults  # noqa: E402
+from tasks.dense import stereo  # noqa: E402
+
+SGBM = defaults(stereo.SgbmStereoConfig)  # the stage's defaults, as a run passes them
 
 SETS = ["tsukuba", "venus", "teddy", "cones"]
 TARGET = {"tsukuba": 0.040, "venus": 0.030, "teddy": 0.14, "cones": 0.11}
@@ -67,14 +70,14 @@ def main() -> None:
     for name in args.sets.split(","):
         left, right, gt, _ = stereo.read_middlebury_pair(root / name)
         h, w = gt.shape
-        _, num = stereo.disparity_range(w, stereo.resolve_params({}))
+        _, num = stereo.disparity_range(w, SGBM)
         t0 = time.perf_counter()
         plain = stereo.disparity_metrics(plain_sgbm(left, right, num), gt)
         t_plain = time.perf_counter() - t0
         gt_num = 16 * math.ceil(float(np.nanmax(gt)) / 16)
         plain_gt = stereo.disparity_metrics(plain_sgbm(left, right, gt_num), gt)
         t0 = time.perf_counter()
-        disp, _ = stereo.compute_disparity(left, right, {})
+        disp, _ = stereo.compute_disparity(left, right, SGBM)
         t_ours = time.perf_counter() - t0
         ours = stereo.disparity_metrics(disp, gt)
         ours_all.append(ours["bad1"])

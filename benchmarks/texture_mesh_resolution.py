@@ -49,7 +49,7 @@ def point(run_dir: Path) -> tuple[tuple[int, int], str, dict]:
     man = json.loads((run_dir / "run.json").read_text())
     met = json.loads((run_dir / "metrics.json").read_text())
     cfg = man["config"]
-    mode = cfg["texture"]["impl"].rsplit("_", 1)[-1]  # tasks.texture:plan_mrf / plan_vertex
+    mode = cfg["texture"]["impl"].rsplit("_", 1)[-1]  # tasks.surface.texture:plan_mrf / plan_vertex
     tex = [t for t in man["tasks"] if t["name"] == "texture.mesh"]
     secs = "cached"  # computed by an earlier run: its time is in that run's run.json
     if tex and tex[0].get("status") == "computed":

@@ -37,27 +37,17 @@ SETS = {
 
 
 def config(name: str, cache: str, chunk: int, voxel: float, limit=None) -> dict:
-    from tasks import dataset_rgbd as D
-    from tasks import fuse_tsdf as F
+    """The run config of ``dataset=rgbd ~sfm fuse=tsdf`` (every option's defaults), for one
+    RGB-D folder with its intrinsics."""
+    from pipeline.config import compose_config
 
-    return {
-        "dataset": {
-            "impl": "tasks.dataset_rgbd:plan_rgbd",
-            **D.DEFAULT_PARAMS,
-            "path": str(DATA / name),
-            "limit": limit,
-            **SETS[name],
-        },
-        "ingest": {"impl": "tasks.ingest:plan_ingest", "max_size": None, "min_images": 1},
-        "fuse": {
-            "impl": "tasks.fuse_tsdf:plan_tsdf",
-            **F.DEFAULT_PARAMS,
-            "chunk_frames": chunk,
-            "voxel_size_m": voxel,
-        },
-        "cache": {"root": cache},
-        "cluster": {"kind": "threads", "workers": 2},
-    }
+    cfg = compose_config(["dataset=rgbd", "dataset.path=.", "~sfm", "fuse=tsdf"])
+    cfg["dataset"].update(path=str(DATA / name), limit=limit, **SETS[name])
+    cfg["ingest"]["min_images"] = 1
+    cfg["fuse"].update(chunk_frames=chunk, voxel_size_m=voxel)
+    cfg["cache"]["root"] = cache
+    cfg["cluster"] = {"kind": "threads", "workers": 2, "library_threads": 1}
+    return cfg
 
 
 def child(args) -> None:

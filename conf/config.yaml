@@ -18,7 +18,6 @@ defaults:
   - cluster: threads     # threads | processes | distributed
   - _self_
 
-seed: 0
 dry_run: false
 cache:
   root: outputs/cache

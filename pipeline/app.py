@@ -17,11 +17,11 @@ import time
 import traceback
 from pathlib import Path
 
+from pipeline.artifacts import InputError, Metrics
 from pipeline.explain import format_table, plan_table
 from pipeline.graph import GraphBuilder, PlanError, PlanIncomplete
 from pipeline.runner import TaskFailed, run_graph
 from pipeline.store import Store
-from tasks.artifacts import InputError
 
 log = logging.getLogger("pipeline")
 
@@ -42,7 +42,6 @@ def collect_exports(g: GraphBuilder, store: Store, run_dir: Path) -> tuple[dict,
     Returns (exports {name: relative path}, metrics, export_stages {name: stage that exported
     it}); the report groups the exports by stage.
     """
-    from tasks.artifacts import Metrics
 
     exports: dict[str, str] = {}
     metrics: dict[str, float] = {}

@@ -1,21 +1,26 @@
 """Building the task graph from the configuration.
 
-Each stage's chosen implementation names a *planner* (``impl: "tasks.sfm:plan_colmap"``):
-a function ``plan(cfg: dict, g: GraphBuilder) -> dict`` that declares its tasks with
-:meth:`GraphBuilder.task` and returns its outputs (nodes or lists of nodes) for later stages,
-which ask for them with :meth:`GraphBuilder.stage`.  Planners only declare; the engine
-computes keys, schedules, caches and exports.  Work that is per view is declared as one task
-per view, so it is cached and parallelised per view.
+Each stage's chosen implementation names a *planner* (``impl: "tasks.sparse.sfm:plan_colmap"``):
+a function ``plan(cfg: dict, g: GraphBuilder) -> StageOutput`` that declares its tasks with
+:meth:`GraphBuilder.task` (or :meth:`GraphBuilder.map` for one task per view) and returns a
+small frozen dataclass of its nodes for later stages, which ask for it with
+:meth:`GraphBuilder.stage`.  Planners only declare; the engine computes keys, schedules,
+caches and exports.  A task's key holds exactly the config values its declaration reads
+(:mod:`pipeline.taskdef`), the planner's data parameters, its inputs' keys and its input
+files' content hashes.  Work that is per view is declared as one task per view, so it is
+cached and parallelised per view; the view's name travels on the node (``Node.view``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.keys import canonical, file_hash, make_key
+from pipeline.taskdef import taskdef
 
 
 class PlanError(Exception):
@@ -45,6 +50,8 @@ class Node:
     exports: Callable | None = None  # exports(artifact, run_dir: Path) -> {name: relpath}
     stage: str = ""
     describes: str = ""  # what the task reads, for error messages (file paths, views)
+    view: str | None = None  # the view this task is about (per-view tasks), else None
+    reads: tuple = ()  # qualified config values in the key ("densify.window", ...)
 
     def upstream(self) -> list[Node]:
         out = []
@@ -91,7 +98,7 @@ class GraphBuilder:
     _current_stage: str = ""
 
     # -- used by planners ----------------------------------------------------------------
-    def stage(self, name: str) -> dict:
+    def stage(self, name: str):
         """Outputs of stage ``name``, planning it first if needed."""
         if name in self._outputs:
             return self._outputs[name]
@@ -109,28 +116,65 @@ class GraphBuilder:
         outer, self._current_stage = self._current_stage, name
         try:
             params = {k: v for k, v in section.items() if k != "impl"}
-            out = planner(params, self) or {}
+            out = planner(params, self)
+            if not dataclasses.is_dataclass(out) or isinstance(out, type):
+                raise PlanError(
+                    f"the planner of stage {name!r} ({section['impl']}) returned "
+                    f"{type(out).__name__}; planners return their stage's output dataclass"
+                )
         finally:
             self._planning.pop()
             self._current_stage = outer
         self._outputs[name] = out
         return out
 
+    def configured(self, stage: str) -> bool:
+        """Whether the run configures ``stage`` (its config section names a planner)."""
+        section = self.config.get(stage)
+        return isinstance(section, dict) and bool(section.get("impl"))
+
+    def config_value(self, qualified: str):
+        """The resolved config value ``"stage.key"`` (PlanError when absent)."""
+        stage, _, key = qualified.partition(".")
+        section = self.config.get(stage)
+        if not isinstance(section, dict) or key not in section:
+            raise PlanError(f"config value {qualified!r} is not set (no such stage or key)")
+        return section[key]
+
     def task(
         self,
         fn: Callable,
         *,
-        name: str,
-        version: str,
         params: dict | None = None,
         inputs: dict | None = None,
         files: dict | None = None,
         label: str | None = None,
         exports: Callable | None = None,
         describes: str = "",
+        view: str | None = None,
     ) -> Node:
-        """Declare a task; returns its node (the same node if declared twice)."""
-        params = canonical(dict(params or {}))
+        """Declare a task; returns its node (the same node if declared twice).
+
+        ``fn`` carries its declaration (:func:`pipeline.taskdef.task`): its name, version and
+        the config values it reads, which the engine takes from the config.  ``params`` are
+        the planner's data parameters (a view's name, its source views); ``files`` input
+        files, content-hashed into the key and passed as paths; ``view`` the view the task
+        is about (the label becomes ``name[view]`` unless given).
+        """
+        td = taskdef(fn)
+        name, version = td.name, td.version
+        data = dict(params or {})
+        config_params = {}
+        qualified = []
+        for read in td.reads:
+            q = read if "." in read else f"{self._current_stage}.{read}"
+            if read in data:
+                raise PlanError(
+                    f"{name}: {read!r} is both a declared config value and a planner parameter"
+                )
+            config_params[read] = self.config_value(q)
+            qualified.append(q)
+        params = canonical({**config_params, **data})
         inputs = dict(inputs or {})
         files = {k: str(Path(v)) for k, v in (files or {}).items()}
         for k, v in inputs.items():
@@ -138,9 +182,10 @@ class GraphBuilder:
             if not all(isinstance(n, Node) for n in items):
                 raise PlanError(f"{name}: input {k!r} must be a Node or a list of Nodes")
         file_hashes = {}
+        stat_cache = getattr(self.store, "stat_cache", None)
         for k, path in files.items():
             try:
-                file_hashes[k] = file_hash(path)
+                file_hashes[k] = file_hash(path, stat_cache)
             except OSError as exc:
                 raise PlanError(f"{name}: cannot read input file {path} ({exc.strerror})") from exc
         input_keys = {
@@ -149,7 +194,7 @@ class GraphBuilder:
         key = make_key(name, version, params, input_keys, file_hashes)
         if key in self.nodes:
             return self.nodes[key]
-        label = label or name
+        label = label or (f"{name}[{view}]" if view is not None else name)
         if label in self.labels and self.labels[label] != key:
             raise PlanError(f"two different tasks share the label {label!r}")
         node = Node(
@@ -164,10 +209,38 @@ class GraphBuilder:
             exports=exports,
             stage=self._current_stage,
             describes=describes or ", ".join(files.values()),
+            view=view,
+            reads=tuple(qualified),
         )
         self.nodes[key] = node
         self.labels[label] = key
         return node
+
+    def map(
+        self,
+        fn: Callable,
+        per_view: dict,
+        *,
+        params: dict | None = None,
+        exports: Callable | None = None,
+        export_views: int | None = None,
+    ) -> dict:
+        """One task of ``fn`` per view: ``{view: {"inputs", "params", "files", "describes"}}``
+        (each part optional) -> ``{view: Node}`` in the same order.  ``params`` are shared by
+        every view; ``exports`` is attached to the first ``export_views`` views (all: None)."""
+        out = {}
+        for i, (view, spec) in enumerate(per_view.items()):
+            spec = spec or {}
+            out[view] = self.task(
+                fn,
+                params={**(params or {}), **spec.get("params", {})},
+                inputs=spec.get("inputs"),
+                files=spec.get("files"),
+                exports=exports if export_views is None or i < export_views else None,
+                describes=spec.get("describes", ""),
+                view=view,
+            )
+        return out
 
     def value(self, node: Node):
         """The artifact of ``node``, computed now if needed.
@@ -201,7 +274,8 @@ class GraphBuilder:
                 self.stage(name)
 
     def file_hashes(self, node: Node) -> dict:
-        return {k: file_hash(p) for k, p in node.files.items()}
+        stat_cache = getattr(self.store, "stat_cache", None)
+        return {k: file_hash(p, stat_cache) for k, p in node.files.items()}
 
 
 def build_graph(config: dict, executor: Callable | None = None, store=None) -> GraphBuilder:

@@ -5,7 +5,12 @@ the task name, its code version, the config values it reads, the keys of its inp
 content hashes of its input files (never their paths, so a moved data folder stays cached).
 Canonical JSON: sorted keys, no whitespace, floats by ``repr`` (round-trip exact), tuples
 as lists.  Anything else (objects, arrays) is refused: a key must not depend on ``id()`` or
-pickling details.  ``tests/engine/test_keys.py`` pins a golden key.
+pickling details.  ``tests/engine/test_engine.py`` pins a golden key.
+
+No path, host or user name enters a key: input files are identified by the SHA-256 of their
+bytes.  To avoid re-reading unchanged files on every plan, :func:`file_hash` keeps a stat
+cache (as git's index does): the digest is reused while a file's size, mtime and inode are
+unchanged, in memory and, with a local store, in ``<cache root>/stat-cache/``.
 """
 
 from __future__ import annotations
@@ -75,18 +80,33 @@ _memo_lock = threading.Lock()
 _memo: dict[tuple, str] = {}
 
 
-def file_hash(path: str | os.PathLike) -> str:
-    """SHA-256 of a file's bytes, memoised per process by (path, size, mtime, inode).
+def file_hash(path: str | os.PathLike, stat_cache: str | os.PathLike | None = None) -> str:
+    """SHA-256 of a file's bytes, memoised by (path, size, mtime, inode).
 
-    Raises FileNotFoundError / IsADirectoryError with the path when it cannot be read.
+    ``stat_cache``: a folder that keeps the memo across processes (one small JSON file per
+    path; a damaged entry is ignored).  Raises FileNotFoundError / IsADirectoryError with the
+    path when it cannot be read.
     """
     p = Path(path)
     st = p.stat()
-    memo_key = (str(p.resolve()), st.st_size, st.st_mtime_ns, st.st_ino)
+    resolved = str(p.resolve())
+    stamp = [st.st_size, st.st_mtime_ns, st.st_ino]
+    memo_key = (resolved, *stamp)
     with _memo_lock:
         hit = _memo.get(memo_key)
     if hit is not None:
         return hit
+    entry = None
+    if stat_cache is not None:
+        entry = Path(stat_cache) / (hashlib.sha256(resolved.encode()).hexdigest()[:32] + ".json")
+        try:
+            saved = json.loads(entry.read_text())
+            if saved.get("stamp") == stamp and str(saved.get("digest", "")).startswith("sha256:"):
+                with _memo_lock:
+                    _memo[memo_key] = saved["digest"]
+                return saved["digest"]
+        except (OSError, ValueError, AttributeError):
+            pass
     h = hashlib.sha256()
     with open(p, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -94,4 +114,12 @@ def file_hash(path: str | os.PathLike) -> str:
     digest = "sha256:" + h.hexdigest()
     with _memo_lock:
         _memo[memo_key] = digest
+    if entry is not None:
+        try:
+            entry.parent.mkdir(parents=True, exist_ok=True)
+            tmp = entry.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp")
+            tmp.write_text(json.dumps({"stamp": stamp, "digest": digest}))
+            os.replace(tmp, entry)
+        except OSError:
+            pass  # the stat cache only saves time
     return digest

@@ -1,14 +1,16 @@
 """The run report: ``report.html`` in the run folder, and in the sweep folder of a multirun.
 
 Reads only what a run leaves: its manifest (``run.json``: tasks, exports, the stage that
-exported each, config, the failure paragraph of a failed run), ``metrics.json``, the exported
-files and, when a stage exported one, ``measurements.json``.  It knows no stage: every exported
+exported each, config, the failure paragraph of a failed run), ``metrics.json`` and the
+exported files.  It knows no stage: every exported JSON document (``measurements.json``, the
+ground truth's ``objects.json``) is shown as tables under its export name, every exported
 picture (``.png``, ``.jpg``, ``.gif``, ``.svg``, ``.webp``; also those inside an exported
 folder) is shown under the stage that exported it, every other export is listed as a link.
 
 Sections: summary (status, times, tasks computed / cached), the failure paragraph of a failed
 run, the sweep (when the run is a job of a Hydra multirun), the metrics (grouped by the prefix
-of their dotted names), the pictures by stage, the measurements, the other exported files,
+of their dotted names), the pictures by stage, the exported JSON documents (measurements),
+the other exported files,
 the tasks (per stage, then each task with status, seconds and key) and the configuration
 (YAML).
 
@@ -185,7 +187,9 @@ class RunContent:
     metrics: dict
     pictures: dict = field(default_factory=dict)  # stage -> [Picture]
     files: list = field(default_factory=list)  # [ExportedFile]
-    measurements: object = None  # parsed measurements.json, when exported
+    # every exported JSON document (other than metrics.json) by export name, shown as tables:
+    # e.g. "measurements" (measurements.json), "ground_truth"
+    tables: dict = field(default_factory=dict)
 
 
 def _stage_of(manifest: dict, name: str) -> str:
@@ -234,8 +238,10 @@ def read_run(run_dir: Path, manifest: dict | None = None) -> RunContent:
                 content.pictures.setdefault(stage, []).append(pic)
             continue
         content.files.append(ExportedFile(name, rel, path.stat().st_size))
-        if path.name == "measurements.json":
-            content.measurements = _read_json(path)
+        if path.suffix.lower() == ".json" and name not in ("metrics", "run"):
+            data = _read_json(path)
+            if data is not None:
+                content.tables[name] = data
     return content
 
 
@@ -386,8 +392,9 @@ def _flatten(d, prefix: str = "") -> dict:
     return out
 
 
-def _measurements_html(data) -> str:
-    """measurements.json as tables: top-level scalars, then each collection of entries."""
+def _json_tables_html(data) -> str:
+    """An exported JSON document as tables: top-level scalars, then each collection of
+    entries (e.g. measurements.json: one row per object)."""
     if isinstance(data, list):
         data = {"entries": data}
     if not isinstance(data, dict):
@@ -538,8 +545,9 @@ def render_run(content: RunContent, sweep_html: str = "") -> str:
             parts += [_figure(p) for p in pics]
             parts.append("</div>")
         sections.append(("pictures", "Pictures", "".join(parts)))
-    if content.measurements is not None:
-        sections.append(("measurements", "Measurements", _measurements_html(content.measurements)))
+    for name, data in content.tables.items():
+        title = name.replace("_", " ").capitalize()
+        sections.append((name, title, _json_tables_html(data)))
     if content.files:
         rows = []
         for f in content.files:

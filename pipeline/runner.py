@@ -9,7 +9,7 @@ cluster whose workers share the cache root.
 
 from __future__ import annotations
 
-import functools
+import importlib
 import inspect
 import logging
 import threading
@@ -17,8 +17,11 @@ import time
 import traceback
 from dataclasses import dataclass
 
+from pipeline.artifacts import InputError
+from pipeline.env import apply_task_environment
 from pipeline.graph import GraphBuilder, Node
 from pipeline.store import Store
+from pipeline.taskdef import Params
 
 log = logging.getLogger("pipeline")
 
@@ -64,7 +67,7 @@ class TaskSpec:
     describes: str
     store_url: str
     index_entry: dict
-    opencv_threads: int | None = 1  # cluster.opencv_threads
+    library_threads: int | None = 1  # cluster.library_threads
 
 
 _stores: dict[str, Store] = {}
@@ -84,21 +87,12 @@ def _ensure_logging() -> None:
         logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s] %(message)s")
 
 
-@functools.cache
-def _opencv_default_threads() -> int:
-    """OpenCV's own thread count in this process, read before the engine first changes it."""
-    import cv2
-
-    return cv2.getNumThreads()
-
-
-def _set_opencv_threads(n: int | None) -> None:
-    """``cv2.setNumThreads`` for the tasks of this process (see ClusterConfig.opencv_threads)."""
-    import cv2
-
-    want = _opencv_default_threads() if n is None else int(n)
-    if cv2.getNumThreads() != want:
-        cv2.setNumThreads(want)
+def _import_task_package(fn) -> None:
+    """Import the top package of a task's module, so that its environment hooks and artifact
+    types are registered in this process (a worker may have unpickled only one module)."""
+    module = getattr(fn, "__module__", "") or ""
+    if module and module != "__main__":
+        importlib.import_module(module.partition(".")[0])
 
 
 def _progress_fn(label: str):
@@ -121,7 +115,8 @@ def execute(spec: TaskSpec, *_upstream_records) -> dict:
         log.info("cache hit %s", spec.key)
         return {"key": spec.key, "status": "cached", "seconds": 0.0}
     log.info("computing %s", spec.key)
-    _set_opencv_threads(spec.opencv_threads)
+    _import_task_package(spec.fn)
+    apply_task_environment(spec.library_threads)
     t0 = time.perf_counter()
     try:
         kwargs = {}
@@ -137,14 +132,22 @@ def execute(spec: TaskSpec, *_upstream_records) -> dict:
             accepts_progress = False
         if accepts_progress:
             kwargs["progress"] = _progress_fn(spec.label)
-        artifact = fn(spec.params, **kwargs)
+        artifact = fn(Params(spec.params, spec.label), **kwargs)
         seconds = time.perf_counter() - t0
-        store.write(spec.key, artifact, {"label": spec.label, "seconds": seconds})
+        published = store.write(spec.key, artifact, {"label": spec.label, "seconds": seconds})
     except TaskFailed:
         raise
+    except OSError as exc:
+        where = getattr(exc, "filename", None) or store.url
+        raise TaskFailed(
+            spec.label,
+            spec.key,
+            spec.describes,
+            f"{type(exc).__name__}: {exc.strerror or exc} ({where}; cache: {store.url})",
+            True,
+            traceback.format_exc(),
+        ) from None
     except Exception as exc:
-        from tasks.artifacts import InputError
-
         problem = str(exc) or type(exc).__name__
         if not isinstance(exc, InputError):
             problem = f"{type(exc).__name__}: {problem}"
@@ -156,7 +159,13 @@ def execute(spec: TaskSpec, *_upstream_records) -> dict:
             isinstance(exc, InputError),
             traceback.format_exc(),
         ) from None
-    store.record_index(spec.name, spec.label, spec.index_entry)
+    try:
+        store.record_index(spec.name, spec.label, spec.index_entry)
+    except OSError as exc:  # the result is published; only dry-run explanations suffer
+        log.warning("could not record %s in the cache index (%s)", spec.label, exc)
+    if not published:
+        log.info("%s was published by another run meanwhile; using that copy", spec.label)
+        return {"key": spec.key, "status": "cached", "seconds": 0.0}
     log.info("done %s in %.2f s", spec.label, seconds)
     return {"key": spec.key, "status": "computed", "seconds": seconds}
 
@@ -174,7 +183,7 @@ def index_entry(node: Node, g: GraphBuilder) -> dict:
 
 
 def specs(
-    g: GraphBuilder, store: Store, nodes: list[Node], opencv_threads: int | None = 1
+    g: GraphBuilder, store: Store, nodes: list[Node], library_threads: int | None = 1
 ) -> dict[str, TaskSpec]:
     out = {}
     for node in nodes:
@@ -191,16 +200,16 @@ def specs(
             describes=node.describes,
             store_url=store.url,
             index_entry=index_entry(node, g),
-            opencv_threads=opencv_threads,
+            library_threads=library_threads,
         )
     return out
 
 
 def dask_graph(
-    g: GraphBuilder, store: Store, nodes: list[Node] | None = None, opencv_threads: int | None = 1
+    g: GraphBuilder, store: Store, nodes: list[Node] | None = None, library_threads: int | None = 1
 ) -> dict:
     nodes = list(g.nodes.values()) if nodes is None else nodes
-    sp = specs(g, store, nodes, opencv_threads)
+    sp = specs(g, store, nodes, library_threads)
     return {node.key: (execute, sp[node.key], *[u.key for u in node.upstream()]) for node in nodes}
 
 
@@ -211,7 +220,7 @@ def run_graph(
 
     Raises TaskFailed on the first failure.
     """
-    dsk = dask_graph(g, store, nodes, cluster.get("opencv_threads", 1))
+    dsk = dask_graph(g, store, nodes, cluster.get("library_threads", 1))
     keys = list(dsk)
     total = len(keys)
     if not keys:

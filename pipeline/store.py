@@ -8,23 +8,26 @@ Layout under ``cache.root`` (a local path or an fsspec URL)::
 
 Publishing is atomic, so a half-written result is never read:
 
-* local paths: the group is written under ``tmp/`` and renamed into ``results/``; a rename
-  onto an existing result fails, and the loser of a race deletes its own copy (both were
-  complete and equal by key).
+* local paths: the group is written under ``tmp/``, its files flushed to disk (fsync), then
+  its completion record ``COMPLETE`` written and flushed, and the folder renamed into
+  ``results/``.  A result counts as present only with its completion record: a folder
+  without one (copied by hand, damaged) is moved aside to ``quarantine/`` with a warning
+  naming it, and the task is computed again.  A rename onto an existing result fails, and
+  the loser of a race deletes its own copy (both were complete and equal by key).
 * other fsspec file systems (no atomic directory rename): the group is written under a unique
   name ``results/<name>/<key>.<uuid>.zarr`` and published by writing the one small marker
   file ``results/<name>/<key>.ref`` naming it, as a single put.  A reader follows the marker;
   a group without a marker is never read.
 
-Every group carries ``attrs["pipeline"]`` with the artifact type, its JSON fields and
-``"complete": true`` written last, so even a copy made by hand is checked before it is used.
+Every group carries ``attrs["pipeline"]`` with the artifact's registered type name and format
+version (:mod:`pipeline.artifacts`; never its module path, so moving a class orphans
+nothing), its JSON fields and ``"complete": true`` written last.
 Zarr (zarr-python 3) does the array I/O; the publish protocol is ours (zarr has none).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import json
 import logging
 import os
@@ -35,11 +38,12 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from tasks.artifacts import Artifact
+from pipeline.artifacts import Artifact, artifact_type, stored_name
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: registered type names and the COMPLETE record
+COMPLETE = "COMPLETE"
 
 
 class StoreError(Exception):
@@ -79,17 +83,20 @@ def _plain(value, where: str):
     raise TypeError(f"{where}: {type(value).__name__} is neither a numpy array nor plain JSON data")
 
 
-def _type_name(artifact: Artifact) -> str:
-    cls = type(artifact)
-    return f"{cls.__module__}:{cls.__qualname__}"
-
-
-def _load_type(name: str):
-    module, _, qual = name.partition(":")
-    obj = importlib.import_module(module)
-    for part in qual.split("."):
-        obj = getattr(obj, part)
-    return obj
+def _fsync_tree(path: Path) -> None:
+    """Flush every file under ``path`` and the folders themselves to disk."""
+    for dirpath, _dirs, files in os.walk(path):
+        for name in files:
+            fd = os.open(os.path.join(dirpath, name), os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        fd = os.open(dirpath, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 def _chunks(arr: np.ndarray):
@@ -107,9 +114,12 @@ def _write_group(zstore, artifact: Artifact, info: dict) -> None:
         if arr.dtype.kind == "f":
             kwargs["fill_value"] = np.nan
         group.create_array(name, data=arr, chunks=_chunks(arr), **kwargs)
+    type_name, type_version = stored_name(artifact)
     meta = {
         "format": FORMAT_VERSION,
-        "type": _type_name(artifact),
+        "type": type_name,
+        "type_version": type_version,
+        "module_hint": type(artifact).__module__,
         "fields": json.dumps(plain, allow_nan=True),
         "arrays": sorted(arrays),
         "info": json.dumps(info, allow_nan=True),
@@ -127,7 +137,15 @@ def _read_group(zstore, where: str) -> tuple[Artifact, dict]:
         raise StoreError(f"{where}: unreadable result ({exc})") from exc
     if not meta or not meta.get("complete"):
         raise StoreError(f"{where}: incomplete result (no completion record)")
-    cls = _load_type(meta["type"])
+    try:
+        cls = artifact_type(meta["type"], meta.get("module_hint", ""))
+    except KeyError as exc:
+        raise StoreError(f"{where}: {exc.args[0]}") from None
+    if int(meta.get("type_version", 1)) != cls.__format_version__:
+        raise StoreError(
+            f"{where}: stored as {meta['type']} format {meta.get('type_version')}, the code "
+            f"reads format {cls.__format_version__}"
+        )
     kwargs = json.loads(meta["fields"])
     for name in meta["arrays"]:
         arr = np.asarray(group[name][...])
@@ -152,11 +170,15 @@ class Store:
                 root = root[len("file://") :]
             self.root = Path(root).expanduser().resolve()
             self.url = str(self.root)
+            if self.root.exists() and not self.root.is_dir():
+                raise StoreError(f"cache.root={self.root} is a file, not a folder")
             (self.root / "results").mkdir(parents=True, exist_ok=True)
             (self.root / "tmp").mkdir(parents=True, exist_ok=True)
+            self.stat_cache = self.root / "stat-cache"
         else:
             import fsspec
 
+            self.stat_cache = None
             self.fs, self.base = fsspec.core.url_to_fs(root)
             self.base = self.base.rstrip("/")
             # zarr's FsspecStore needs an async file system; wrap sync ones (memory, sftp...).
@@ -187,9 +209,30 @@ class Store:
 
     # -- queries -------------------------------------------------------------------------
     def exists(self, key: str) -> bool:
+        """Whether ``key``'s complete result is there.  Locally, a result folder without its
+        completion record is moved aside (``quarantine/``, with a warning) and counts as
+        absent, so the task is computed again."""
         if self.is_local:
-            return self._local_path(key).is_dir()
+            path = self._local_path(key)
+            if (path / COMPLETE).is_file():
+                return True
+            if path.is_dir():
+                self._quarantine(path)
+            return False
         return self.fs.exists(self._ref_path(key))
+
+    def _quarantine(self, path: Path) -> None:
+        dest = self.root / "quarantine" / f"{path.name}.{uuid.uuid4().hex[:8]}"
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.rename(path, dest)
+        except FileNotFoundError:
+            return  # another process moved or replaced it meanwhile
+        log.warning(
+            "%s has no completion record (interrupted or damaged): moved to %s, recomputing",
+            path,
+            dest,
+        )
 
     def read(self, key: str) -> Artifact:
         return self.read_with_info(key)[0]
@@ -199,6 +242,8 @@ class Store:
             path = self._local_path(key)
             if not path.is_dir():
                 raise StoreError(f"{path}: no such result")
+            if not (path / COMPLETE).is_file():
+                raise StoreError(f"{path}: incomplete result (no completion record)")
             return _read_group(zarr.storage.LocalStore(path, read_only=True), str(path))
         ref = self._ref_path(key)
         try:
@@ -222,11 +267,19 @@ class Store:
             tmp = self.root / "tmp" / f"{key}.{token}.zarr"
             try:
                 _write_group(zarr.storage.LocalStore(tmp), artifact, info)
+                _fsync_tree(tmp)
+                record = tmp / COMPLETE
+                with open(record, "w") as f:
+                    f.write(json.dumps({"key": key, "type": stored_name(artifact)[0]}))
+                    f.flush()
+                    os.fsync(f.fileno())
                 final.parent.mkdir(parents=True, exist_ok=True)
+                if final.is_dir() and not (final / COMPLETE).is_file():
+                    self._quarantine(final)
                 try:
                     os.rename(tmp, final)
                 except OSError:
-                    if final.is_dir():
+                    if (final / COMPLETE).is_file():
                         return False  # lost a race; the published copy is complete
                     raise
                 return True

@@ -42,6 +42,35 @@ def cli(*args: str, timeout: float = 900, env: dict | None = None, check: bool =
     return proc
 
 
+def kill_after(*args: str, marker: str, count: int, timeout: float = 600) -> int:
+    """Run ``python -m pipeline ARGS`` and SIGKILL its whole process group as soon as
+    ``count`` log lines contain ``marker`` (e.g. ``"done sfm.extract["``): a kill at a moment
+    the test chooses.  Returns how many such lines were seen (``count`` unless the run ended
+    first); fails if the marker does not come within ``timeout`` seconds."""
+    import signal
+    import time
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline", *args],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    seen, deadline = 0, time.monotonic() + timeout
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if marker in line:
+            seen += 1
+            if seen == count:
+                break
+        assert time.monotonic() < deadline, f"the run never reached {marker!r} {count} times"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=60)
+    return seen
+
+
 def manifest(run_dir: Path) -> dict:
     return json.loads((Path(run_dir) / "run.json").read_text())
 

@@ -43,22 +43,34 @@ def test_sceaux_registers_all_11(tmp_path):
 
 
 @needs_data("temple_ring")
-def test_temple_known_poses_uses_all_views_and_points_lie_in_the_box(tmp_path):
-    run_dir = tmp_path / "run"
-    cli(
+def test_temple_known_poses_uses_all_views_and_a_moved_folder_stays_cached(tmp_path):
+    """All 47 views registered, points in the README's box; then the data folder is moved
+    and renamed: the same command on it computes nothing (keys hold contents, not paths)."""
+    first = tmp_path / "a" / "temple_ring"
+    shutil.copytree(DATA / "temple_ring", first)
+    common = [
         "+experiment=temple_known_poses",
-        "~views",  # SfM only: the dense stages have their own tests
+        "~views",  # SfM only: the dense stages have their own tests and take no paths
         "~densify",
         "~fuse",
-        f"hydra.run.dir={run_dir}",
         f"cache.root={tmp_path / 'cache'}",
-    )
+    ]
+    run_dir = tmp_path / "run"
+    cli(*common, f"dataset.path={first}", f"hydra.run.dir={run_dir}")
     m = metrics(run_dir)
     assert m["sfm.registered_views"] == 47 and m["sfm.total_views"] == 47
     pts = _points(run_dir)
     lo, hi = TEMPLE_BOX
     inside = np.all((pts >= lo - 0.01) & (pts <= hi + 0.01), axis=1).mean()
     assert len(pts) > 3000 and inside >= 0.95, (len(pts), inside)
+
+    moved = tmp_path / "elsewhere" / "my temple copy"
+    moved.parent.mkdir()
+    first.rename(moved)
+    cli(*common, f"dataset.path={moved}", f"hydra.run.dir={tmp_path / 'run2'}")
+    st = statuses(manifest(tmp_path / "run2"))
+    assert set(st.values()) == {"cached"}, {k: v for k, v in st.items() if v != "cached"}
+    assert metrics(tmp_path / "run2") == m
 
 
 def _temple_folder(tmp: Path, n: int = 5) -> Path:

@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
-from tests.conftest import REPO, cli, manifest, metrics, statuses
+from tests.conftest import REPO, cli, kill_after, manifest, metrics, statuses
 
 pytestmark = pytest.mark.slow
 
@@ -124,34 +121,16 @@ def _sparse_points(run_dir: Path) -> list[str]:
 
 def test_kill_then_resume_equals_clean_run(tmp_path, small_clean):
     cache = tmp_path / "cache"
-    cmd = [
-        sys.executable,
-        "-m",
-        "pipeline",
+    # Kill in the middle of the per-view feature extraction (some views done, some not).
+    seen = kill_after(
         *SMALL,
         f"cache.root={cache}",
         f"hydra.run.dir={tmp_path / 'killed'}",
-    ]
-    proc = subprocess.Popen(
-        cmd,
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,
+        marker="done sfm.extract[",
+        count=3,
+        timeout=300,
     )
-    # Kill in the middle of the per-view feature extraction (some views done, some not).
-    seen = 0
-    deadline = time.monotonic() + 300
-    for line in proc.stdout:
-        if "done sfm.extract[" in line:
-            seen += 1
-            if seen == 3:
-                break
-        assert time.monotonic() < deadline, "the run never reached feature extraction"
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    assert seen == 3
     run_dir, _ = _run(tmp_path, "resumed", *SMALL, cache=cache)
     st = statuses(manifest(run_dir))
     extract = [v for k, v in st.items() if k.startswith("sfm.extract[")]

@@ -4,6 +4,7 @@
 # cx, cy, disparity_scale, per-pair "pairs": {...}).  SfM has nothing to do on such pairs:
 #   python -m pipeline dataset=stereo dataset.path=../shared/data/middlebury_stereo ~sfm stereo=sgbm
 # (a single pair: add ingest.min_images=1).  Every value and its meaning: DEFAULT_PARAMS in
-# tasks/dataset_stereo.py, e.g. dataset.focal_px=525 dataset.baseline_m=0.1 dataset.pairs=[teddy]
+# tasks/datasets/stereo.py, e.g. dataset.focal_px=525 dataset.baseline_m=0.1 dataset.pairs=[teddy]
 defaults: [stereo_schema, _self_]
+impl: tasks.datasets.stereo:plan_stereo
 path: ???

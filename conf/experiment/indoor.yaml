@@ -22,7 +22,7 @@ views:
 
 # quadric decimation of the Poisson mesh to 150k faces (from ~610k at depth 9): the same
 # F-score (0.955), less surface roughness in the measured areas, and the texture carries the
-# image detail (tasks/mesh.py docstring: "Decimation")
+# image detail (tasks/surface/mesh.py docstring: "Decimation")
 mesh:
   target_faces: 150000
 

@@ -6,6 +6,7 @@
 #   python -m pipeline +experiment=indoor_hybrid mesh=poisson measure=default
 # Without a metric scale: measure.known_distance='{a: [0,0,0], b: [1,0,0], metres: 0.5}' or
 #   measure.known_object='{name_or_index: 0, dimension: length, metres: 0.30}'
-# Every value and its meaning: DEFAULT_PARAMS in tasks/measure.py, e.g.
+# Every value and its meaning: DEFAULT_PARAMS in tasks/analysis/measure.py, e.g.
 #   measure.base=vertical, measure.plane_dist_rel=0.003, measure.max_planes=0 (no planes)
 defaults: [default_schema, _self_]
+impl: tasks.analysis.measure:plan_default

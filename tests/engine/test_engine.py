@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from pipeline.app import RunError, run
 from pipeline.graph import build_graph
 from pipeline.keys import file_hash, make_key
 from pipeline.store import Store
+from pipeline.taskdef import task
 from tests.engine import toy
 
 
@@ -125,7 +127,7 @@ def test_failing_task_gives_one_paragraph_and_keeps_cache(tmp_path):
 
 def test_failure_half_way_through_writing_is_never_reused(tmp_path, monkeypatch):
     """A write that dies after some arrays are on disk publishes nothing."""
-    from tasks.artifacts import SparseModel
+    from tasks.core.artifacts import SparseModel
 
     root = tmp_path / "cache"
     store = Store(root)
@@ -149,6 +151,7 @@ def test_failure_half_way_through_writing_is_never_reused(tmp_path, monkeypatch)
     cfg = toy.config(root, dataset__n=1)
     original = toy.make_numbers
 
+    @task("toy.source", version="1", reads=("scale", "sleep", "fail_item"))
     def two_arrays(params):
         art = original(params)
         return SparseModel(names=[art.note], width=[1], height=[1])
@@ -214,20 +217,23 @@ def test_data_dependent_plan_computes_what_it_needs_while_planning(tmp_path, cap
     assert st["toy.big[1]"] == "computed" and st["toy.big[2]"] == "cached"
 
 
-def _opencv_threads(params: dict):
+@task("probe", version="1")
+def _opencv_threads(params):
     import cv2
 
-    from tasks.artifacts import Metrics
+    from pipeline.artifacts import Metrics
 
     return Metrics(values={"threads": float(cv2.getNumThreads())})
 
 
 @pytest.mark.parametrize("setting", [1, 2, None])
-def test_tasks_run_with_the_configured_opencv_threads(tmp_path, setting):
-    """cluster.opencv_threads reaches cv2 inside the task (1: results independent of load)."""
+def test_tasks_run_with_the_configured_library_threads(tmp_path, setting):
+    """cluster.library_threads reaches cv2 inside the task through the environment hook that
+    tasks/ registers (1: results independent of load)."""
     import cv2
 
-    from pipeline.runner import TaskSpec, _opencv_default_threads, execute
+    from pipeline.runner import TaskSpec, execute
+    from tasks.core.threads import _opencv_default_threads
 
     store = Store(tmp_path / "cache")
     before = cv2.getNumThreads()
@@ -244,10 +250,177 @@ def test_tasks_run_with_the_configured_opencv_threads(tmp_path, setting):
             describes="probe",
             store_url=store.url,
             index_entry={},
-            opencv_threads=setting,
+            library_threads=setting,
         )
         assert execute(spec)["status"] == "computed"
         got = store.read(spec.key).values["threads"]
         assert got == (_opencv_default_threads() if setting is None else setting)
     finally:
         cv2.setNumThreads(before)
+
+
+# -- the contract: declared reads, keys from contents, stable types, complete results --------
+
+
+def test_a_task_gets_exactly_its_declared_values(tmp_path):
+    """Only declared values enter a key; a value no task declares changes no key."""
+    g1 = build_graph(toy.config(tmp_path / "c"))
+    node = g1.nodes[g1.labels["toy.source[0]"]]
+    assert dict(node.params) == {"scale": 1.0, "sleep": 0.0, "fail_item": None, "item": 0}
+    assert node.reads == ("dataset.scale", "dataset.sleep", "dataset.fail_item")
+    g2 = build_graph(toy.config(tmp_path / "c", dataset__unrelated=7))
+    assert set(g1.nodes) == set(g2.nodes)
+    g3 = build_graph(toy.config(tmp_path / "c", dataset__scale=2.0))
+    changed = {n.label for k, n in g3.nodes.items() if k not in g1.nodes}
+    # the sources declare dataset.scale; the total changes only through its inputs' keys
+    assert changed == {"toy.source[0]", "toy.source[1]", "toy.source[2]", "toy.total"}
+
+
+@task("toy.sneaky", version="1", reads=("offset",))
+def _sneaky(params):
+    params.get("scale", 1.0)  # not declared: must fail, even with a default
+    return toy.Numbers(item=0)
+
+
+def test_reading_an_undeclared_value_fails_loudly(tmp_path):
+    from pipeline.taskdef import Params, UndeclaredRead
+
+    with pytest.raises(UndeclaredRead, match="does not declare"):
+        _sneaky(Params({"offset": 0.0}, "toy.sneaky"))
+
+    @dataclass(frozen=True)
+    class Out:
+        node: object
+
+    import tests.engine.toy as t
+
+    t.plan_sneaky = lambda cfg, g: Out(g.task(_sneaky))
+    cfg = toy.config(tmp_path / "c") | {
+        "sfm": {"impl": "tests.engine.toy:plan_sneaky", "offset": 0}
+    }
+    with pytest.raises(RunError, match="reads 'scale', which it does not declare"):
+        run(cfg, tmp_path / "r")
+
+
+def test_a_declared_value_missing_from_the_config_is_a_plan_error(tmp_path):
+    from pipeline.graph import PlanError
+
+    cfg = toy.config(tmp_path / "c")
+    del cfg["dataset"]["sleep"]
+    with pytest.raises(PlanError, match="dataset.sleep"):
+        build_graph(cfg)
+
+
+def test_planners_return_typed_outputs(tmp_path):
+    import tests.engine.toy as t
+
+    t.plan_dict = lambda cfg, g: {"items": []}
+    cfg = toy.config(tmp_path / "c") | {"sfm": {"impl": "tests.engine.toy:plan_dict"}}
+    with pytest.raises(RunError, match="returned dict"):
+        run(cfg, tmp_path / "r")
+
+
+def test_moving_a_data_folder_keeps_every_key(tmp_path):
+    a = tmp_path / "one" / "data"
+    a.mkdir(parents=True)
+    (a / "n.txt").write_text("1 2 3")
+    g1 = build_graph(toy.config(tmp_path / "c", dataset__file=str(a / "n.txt")))
+    b = tmp_path / "elsewhere" / "moved"
+    b.parent.mkdir()
+    a.rename(b)
+    g2 = build_graph(toy.config(tmp_path / "c", dataset__file=str(b / "n.txt")))
+    assert set(g1.nodes) == set(g2.nodes)
+    for node in g2.nodes.values():
+        assert str(tmp_path) not in json.dumps(node.params)
+
+
+def test_stat_cache_avoids_rereading_and_notices_changes(tmp_path, monkeypatch):
+    import pipeline.keys as keys
+
+    f = tmp_path / "f.bin"
+    f.write_bytes(b"abc")
+    cache = tmp_path / "stat"
+    h = file_hash(f, cache)
+    assert len(list(cache.iterdir())) == 1
+    keys._memo.clear()  # a new process: only the stat cache remembers
+    opened = []
+    real_open = open
+    monkeypatch.setattr(
+        "builtins.open", lambda p, *a, **k: opened.append(p) or real_open(p, *a, **k)
+    )
+    assert file_hash(f, cache) == h and not opened
+    monkeypatch.undo()
+    f.write_bytes(b"abd")  # same size, new mtime
+    assert file_hash(f, cache) != h
+
+
+def test_a_result_without_its_completion_record_is_recomputed(tmp_path, caplog):
+    root = tmp_path / "cache"
+    cfg = toy.config(root)
+    run(cfg, tmp_path / "r1")
+    store = Store(root)
+    key = build_graph(cfg).labels["toy.source[1]"]
+    path = store._local_path(key)
+    (path / "COMPLETE").unlink()
+    with caplog.at_level("WARNING"):
+        m = run(cfg, tmp_path / "r2")
+    assert str(path) in caplog.text and "no completion record" in caplog.text
+    st = statuses(m)
+    assert st["toy.source[1]"] == "computed" and st["toy.source[0]"] == "cached"
+    assert (path / "COMPLETE").is_file()
+    assert len(list((root / "quarantine").iterdir())) == 1
+
+
+def test_moving_an_artifact_class_keeps_stored_results_readable(tmp_path):
+    """Results are stored under the registered name, not the module path."""
+    import sys
+    import types
+
+    import pipeline.artifacts as A
+
+    store = Store(tmp_path / "cache")
+
+    @dataclass
+    class Probe(A.Artifact, stored_as="test.moving_probe"):
+        value: float = 0.0
+        arr: np.ndarray = A.empty(0)
+
+    Probe.__module__ = "tests.engine.old_place_that_no_longer_exists"
+    store.write("probe-1", Probe(value=2.5, arr=np.arange(3.0)))
+    # "move" the class: a new module defines it, the old one is gone
+    del A._REGISTRY["test.moving_probe"]
+    moved = types.ModuleType("tests.engine.new_place")
+    sys.modules["tests.engine.new_place"] = moved
+    exec(
+        "from dataclasses import dataclass\n"
+        "import numpy as np\n"
+        "import pipeline.artifacts as A\n"
+        "@dataclass\n"
+        "class Probe(A.Artifact, stored_as='test.moving_probe'):\n"
+        "    value: float = 0.0\n"
+        "    arr: np.ndarray = A.empty(0)\n",
+        moved.__dict__,
+    )
+    try:
+        back = store.read("probe-1")
+        assert type(back) is moved.Probe and back.value == 2.5
+        np.testing.assert_array_equal(back.arr, np.arange(3.0))
+    finally:
+        del sys.modules["tests.engine.new_place"]
+        del A._REGISTRY["test.moving_probe"]
+
+
+def test_two_classes_cannot_claim_one_stored_name():
+    import pipeline.artifacts as A
+
+    with pytest.raises(TypeError, match="claimed by"):
+
+        @dataclass
+        class Other(A.Artifact, stored_as="toy.numbers"):
+            x: int = 0
+
+    with pytest.raises(TypeError, match="stable stored name"):
+
+        @dataclass
+        class Nameless(A.Artifact):
+            x: int = 0

@@ -7,6 +7,7 @@ import json
 import logging
 import re
 import time
+from dataclasses import dataclass
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -16,8 +17,9 @@ from PIL import Image
 
 from pipeline import report
 from pipeline.app import RunError, run
-from tasks.artifacts import ImageArtifact, SparseModel
-from tasks.geometry import look_at
+from pipeline.taskdef import task
+from tasks.core.artifacts import ImageArtifact, SparseModel
+from tasks.core.geometry import look_at
 from tests.conftest import cli, manifest
 from tests.engine import toy
 
@@ -251,7 +253,7 @@ def synthetic_model(n_views: int = 8, metric: bool = False) -> SparseModel:
 
 
 def test_picture_axes_put_the_thin_direction_last():
-    from tasks.sfm import _picture_axes
+    from tasks.sparse.sfm import _picture_axes
 
     rng = np.random.default_rng(1)
     pts = rng.uniform([-2, -1, -0.1], [2, 1, 0.1], size=(2000, 3))
@@ -281,7 +283,7 @@ def test_picture_axes_put_the_thin_direction_last():
 
 
 def test_sfm_export_writes_the_sparse_picture(tmp_path):
-    from tasks.sfm import export_model
+    from tasks.sparse.sfm import export_model
 
     exported = export_model(synthetic_model(), tmp_path)
     assert exported["sparse_points"] == "sparse_points.png"
@@ -295,7 +297,7 @@ def test_sfm_export_writes_the_sparse_picture(tmp_path):
 
 
 def test_sparse_picture_of_an_empty_model(tmp_path):
-    from tasks.sfm import write_points_picture
+    from tasks.sparse.sfm import write_points_picture
 
     empty = SparseModel(names=["a"], width=[1], height=[1], registered=np.zeros(1, bool))
     empty.cam_from_world = np.full((1, 3, 4), np.nan)
@@ -309,14 +311,16 @@ def test_sparse_picture_of_an_empty_model(tmp_path):
 # ------------------------------------------------------------------------------------------
 
 
-def _picture(params: dict) -> ImageArtifact:
+@task("pictures.make", version="1", reads=("blue",))
+def _picture(params) -> ImageArtifact:
     h, w = 48, 64
     y, x = np.mgrid[0:h, 0:w]
     rgb = np.stack([x * 4, y * 5, np.full_like(x, params["blue"])], axis=-1).astype(np.uint8)
     return ImageArtifact(name=params["name"], source="synthetic", ok=True, rgb=rgb)
 
 
-def _sparse(params: dict) -> SparseModel:
+@task("pictures.sparse", version="1")
+def _sparse(params) -> SparseModel:
     return synthetic_model()
 
 
@@ -340,22 +344,22 @@ def export_picture(image: ImageArtifact, run_dir: Path) -> dict:
 
 
 def export_sparse(model: SparseModel, run_dir: Path) -> dict:
-    from tasks.sfm import export_model
+    from tasks.sparse.sfm import export_model
 
     return export_model(model, run_dir)
 
 
-def plan_pictures(cfg: dict, g) -> dict:
+@dataclass(frozen=True)
+class PicturesOutput:
+    picture: object
+    sparse: object
+
+
+def plan_pictures(cfg: dict, g) -> PicturesOutput:
     g.stage("ingest")  # after the toy sum, so that the run has metrics too
-    pic = g.task(
-        _picture,
-        name="pictures.make",
-        version="1",
-        params={"name": "gradient", "blue": cfg["blue"]},
-        exports=export_picture,
-    )
-    sparse = g.task(_sparse, name="pictures.sparse", version="1", exports=export_sparse)
-    return {"picture": pic, "sparse": sparse}
+    pic = g.task(_picture, params={"name": "gradient"}, exports=export_picture)
+    sparse = g.task(_sparse, exports=export_sparse)
+    return PicturesOutput(picture=pic, sparse=sparse)
 
 
 def toy_with_pictures(cache_root: Path, **overrides) -> dict:

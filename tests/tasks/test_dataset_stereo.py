@@ -1,4 +1,4 @@
-"""Tests of tasks.dataset_stereo: both folder layouts, calibration, bad input, the pipeline
+"""Tests of tasks.datasets.stereo: both folder layouts, calibration, bad input, the pipeline
 run on a folder of pairs (stereo.<pair>.bad1), and the Middlebury data when present."""
 
 from __future__ import annotations
@@ -9,10 +9,15 @@ import cv2
 import numpy as np
 import pytest
 
-from tasks import dataset_stereo as DS
-from tasks import stereo as S
-from tasks.artifacts import InputError
+from pipeline.graph import GraphBuilder
+from pipeline.taskdef import defaults
+from tasks.core.artifacts import InputError
+from tasks.datasets import stereo as DS
+from tasks.dense import stereo as S
 from tests.conftest import DATA, needs_data
+from tests.tasks.planning import run_node
+
+SGBM = defaults(S.SgbmStereoConfig)
 
 H, W = 120, 160
 SHIFT = 6  # right(x) = left(x + 6): disparity 6 px everywhere
@@ -35,19 +40,13 @@ def write_pair(folder, name, seed=0, right_width=W):
     return left
 
 
-class _G:
-    """Records the declared tasks; runs nothing."""
-
-    def __init__(self):
-        self.tasks = []
-
-    def task(self, fn, **kw):
-        self.tasks.append((fn, kw))
-        return kw.get("label") or kw["name"]
+def plan(cfg: dict):
+    """The dataset stage planned by the engine's graph builder (nothing runs)."""
+    g = GraphBuilder(config={"dataset": {"impl": "tasks.datasets.stereo:plan_stereo", **cfg}})
+    return g.stage("dataset")
 
 
-def _run(fn, kw):
-    return fn(kw.get("params") or {}, **(kw.get("files") or {}))
+run = run_node
 
 
 def test_folders_layout_with_calibration_and_ground_truth(tmp_path):
@@ -65,30 +64,33 @@ def test_folders_layout_with_calibration_and_ground_truth(tmp_path):
         "pairs": {"b": {"baseline_m": 0.2}},
     }
     (tmp_path / "stereo.json").write_text(json.dumps(calib))
-    g = _G()
-    out = DS.plan_stereo({**DS.DEFAULT_PARAMS, "path": str(tmp_path)}, g)
-    assert out["stereo_pairs"] == ["dataset.stereo_pair[a]", "dataset.stereo_pair[b]"]
-    assert [v["name"] for v in out["views"]] == ["a", "b"]
-    assert out["views"][0]["path"].endswith("left/a.png")
-    assert {v["camera_group"] for v in out["views"]} == {"a", "b"}
-    a = _run(*g.tasks[0])
+    out = plan({**DS.DEFAULT_PARAMS, "path": str(tmp_path)})
+    labels = [n.label for n in out.stereo_pairs.values()]
+    assert labels == ["dataset.stereo_pair[a]", "dataset.stereo_pair[b]"]
+    assert list(out.views) == ["a", "b"] and not out.ground_truth
+    assert out.views["a"].path.endswith("left/a.png")
+    assert {v.camera_group for v in out.views.values()} == {"a", "b"}
+    a = run(out.stereo_pairs["a"])
     assert a.left.shape == (H, W, 3) and a.right.shape == (H, W, 3)
     np.testing.assert_allclose(a.K, [[200, 0, 80], [0, 200, (H - 1) / 2], [0, 0, 1]])
-    assert a.baseline_m == 0.1 and a.gt_source.endswith("disparity/a.png")
+    assert out.stereo_pairs["a"].files["gt"].endswith("disparity/a.png")
+    assert a.baseline_m == 0.1 and a.gt_source == "file" and a.left_source == "file"
     assert np.isnan(a.gt_disparity_px[:, :10]).all()
     assert np.nanmin(a.gt_disparity_px) == np.nanmax(a.gt_disparity_px) == SHIFT
-    b = _run(*g.tasks[1])
-    assert b.baseline_m == 0.2 and b.gt_disparity_px.size == 0
-    meta = _run(*g.tasks[2])
+    b = run(out.stereo_pairs["b"])
+    assert b.baseline_m == 0.2 and b.gt_disparity_px.size == 0 and b.gt_source == ""
+    meta = run(out.meta)
     assert meta.names == ["a", "b"] and meta.width == [W, W] and not meta.poses_known
+    np.testing.assert_allclose(meta.K[0], a.K)
+    assert meta.source == "2 stereo pairs"
     # the stereo stage on it: depth z = b f / d, and scores against the ground truth
-    sd = S._pair_task(dict(S.DEFAULT_PARAMS), a)
+    sd = S._pair_task(SGBM, a)
     inner = sd.disparity_px[10:-10, 20:-20]
     assert np.mean(np.abs(inner - SHIFT) <= 0.25) > 0.95
     np.testing.assert_allclose(
         np.nanmedian(sd.depth_z_m[10:-10, 20:-20]), 0.1 * 200 / SHIFT, rtol=0.01
     )
-    m = S._pair_metrics_task({}, [sd, S._pair_task(dict(S.DEFAULT_PARAMS), b)], [a, b]).values
+    m = S._pair_metrics_task({}, [sd, S._pair_task(SGBM, b)], [a, b]).values
     assert m["stereo.a.bad1"] < 0.05 and m["stereo.views"] == 1
     assert "stereo.b.bad1" not in m and m["stereo.b.valid_share"] > 0.9
 
@@ -99,21 +101,17 @@ def test_npy_ground_truth_and_options_as_calibration(tmp_path):
     gt = np.full((H, W), float(SHIFT), np.float32)
     gt[0] = np.nan
     np.save(tmp_path / "disparity" / "p.npy", gt)
-    g = _G()
     cfg = {**DS.DEFAULT_PARAMS, "path": str(tmp_path), "focal_px": 100, "baseline_m": 0.05}
-    DS.plan_stereo(cfg, g)
-    pair = _run(*g.tasks[0])
+    pair = run(plan(cfg).stereo_pairs["p"])
     assert pair.K[0, 0] == 100 and pair.baseline_m == 0.05
     assert np.isnan(pair.gt_disparity_px[0]).all() and np.nanmax(pair.gt_disparity_px) == SHIFT
 
 
 def test_no_calibration_gives_disparity_only(tmp_path):
     write_pair(tmp_path, "p", 3)
-    g = _G()
-    DS.plan_stereo({**DS.DEFAULT_PARAMS, "path": str(tmp_path)}, g)
-    pair = _run(*g.tasks[0])
+    pair = run(plan({**DS.DEFAULT_PARAMS, "path": str(tmp_path)}).stereo_pairs["p"])
     assert np.isnan(pair.K).all() and np.isnan(pair.baseline_m)
-    sd = S._pair_task(dict(S.DEFAULT_PARAMS), pair)
+    sd = S._pair_task(SGBM, pair)
     assert np.isnan(sd.depth_z_m).all()
     assert np.nanmedian(sd.disparity_px) == pytest.approx(SHIFT, abs=0.05)
 
@@ -123,42 +121,41 @@ def test_bad_input_names_the_file(tmp_path):
     cfg = {**DS.DEFAULT_PARAMS, "path": str(tmp_path)}
     (tmp_path / "left" / "b.png").write_bytes((tmp_path / "left" / "a.png").read_bytes())
     with pytest.raises(InputError, match=r"right/b\.png: right image missing.*left/b\.png"):
-        DS.plan_stereo(cfg, _G())
+        plan(cfg)
     (tmp_path / "left" / "b.png").unlink()
     write_pair(tmp_path, "c", 1, right_width=W - 10)
     with pytest.raises(
         InputError, match=r"different sizes: .*left/c\.png is 160x120, .*right/c\.png is 150x120"
     ):
-        DS.plan_stereo(cfg, _G())
+        plan(cfg)
     for k in ("left", "right"):
         (tmp_path / k / "c.png").unlink()
     (tmp_path / "stereo.json").write_text(json.dumps({"focal_px": 500, "baseline_m": -0.1}))
     with pytest.raises(InputError, match=r"stereo\.json: baseline_m=-0\.1 must be > 0"):
-        DS.plan_stereo(cfg, _G())
+        plan(cfg)
     (tmp_path / "stereo.json").write_text(json.dumps({"focal_px": 500, "pairs": {"a": {"x": 1}}}))
     with pytest.raises(InputError, match=r"stereo\.json: unknown keys \['x'\]"):
-        DS.plan_stereo(cfg, _G())
+        plan(cfg)
     (tmp_path / "stereo.json").unlink()
     with pytest.raises(InputError, match=r"dataset\.baseline_m: baseline_m=0 must be > 0"):
-        DS.plan_stereo({**cfg, "baseline_m": 0}, _G())
+        plan({**cfg, "baseline_m": 0})
     with pytest.raises(InputError, match=r"dataset\.pairs: \['zz'\] not found"):
-        DS.plan_stereo({**cfg, "pairs": ["zz"]}, _G())
+        plan({**cfg, "pairs": ["zz"]})
     with pytest.raises(InputError, match="no such folder"):
-        DS.plan_stereo({**cfg, "path": str(tmp_path / "nope")}, _G())
+        plan({**cfg, "path": str(tmp_path / "nope")})
     # Middlebury layout: a sub-folder with a left image but no right one
     mb = tmp_path / "mb"
     (mb / "teddy").mkdir(parents=True)
     cv2.imwrite(str(mb / "teddy" / "im2.png"), _texture(5))
     with pytest.raises(InputError, match=r"teddy/im6\.png: right image missing"):
-        DS.plan_stereo({**cfg, "path": str(mb)}, _G())
+        plan({**cfg, "path": str(mb)})
     # a ground truth of another size, read by the pair task
     write_pair(tmp_path, "a", 0)
     (tmp_path / "disparity").mkdir()
     cv2.imwrite(str(tmp_path / "disparity" / "a.png"), np.ones((H, W - 1), np.uint8))
-    g = _G()
-    DS.plan_stereo(cfg, g)
+    node = plan(cfg).stereo_pairs["a"]
     with pytest.raises(InputError, match=r"disparity/a\.png: ground truth is 159x120"):
-        _run(*g.tasks[0])
+        run(node)
 
 
 def test_middlebury_layout_one_folder_per_pair(tmp_path):
@@ -171,20 +168,40 @@ def test_middlebury_layout_one_folder_per_pair(tmp_path):
         if name == "cones":  # 2003: disp2.png at 4 per px
             cv2.imwrite(str(d / "disp2.png"), np.full((H, W), 4 * SHIFT, np.uint8))
     (tmp_path / "notes").mkdir()  # no pair: skipped with a warning
-    g = _G()
-    out = DS.plan_stereo({**DS.DEFAULT_PARAMS, "path": str(tmp_path)}, g)
-    assert [v["name"] for v in out["views"]] == ["cones", "venus"]
-    cones = _run(*g.tasks[0])
-    assert np.nanmax(cones.gt_disparity_px) == SHIFT and cones.gt_source.endswith("disp2.png")
-    assert _run(*g.tasks[1]).gt_disparity_px.size == 0
+    out = plan({**DS.DEFAULT_PARAMS, "path": str(tmp_path)})
+    assert list(out.views) == ["cones", "venus"]
+    cones = run(out.stereo_pairs["cones"])
+    assert out.stereo_pairs["cones"].files["gt"].endswith("disp2.png")
+    assert np.nanmax(cones.gt_disparity_px) == SHIFT and cones.gt_source == "file"
+    assert run(out.stereo_pairs["venus"]).gt_disparity_px.size == 0
     # the folder itself may be the pair
-    g = _G()
-    out = DS.plan_stereo({**DS.DEFAULT_PARAMS, "path": str(tmp_path / "venus")}, g)
-    assert [v["name"] for v in out["views"]] == ["venus"]
+    out = plan({**DS.DEFAULT_PARAMS, "path": str(tmp_path / "venus")})
+    assert list(out.views) == ["venus"]
+
+
+def test_moving_the_folder_keeps_every_key_and_calibration_is_read_by_the_tasks(tmp_path):
+    data = tmp_path / "pairs"
+    for k in range(2):
+        write_pair(data, f"p{k}", k)
+    (data / "stereo.json").write_text(json.dumps({"focal_px": 200, "baseline_m": 0.1}))
+    before = plan({**DS.DEFAULT_PARAMS, "path": str(data)})
+    for n in before.stereo_pairs.values():  # data and declared values only: no K from the plan
+        assert set(n.params) == {"name", "gt_scale", *DS.PAIR_KEYS}
+    moved = tmp_path / "moved"
+    data.rename(moved)
+    after = plan({**DS.DEFAULT_PARAMS, "path": str(moved)})
+    assert after.meta.key == before.meta.key
+    assert [n.key for n in after.stereo_pairs.values()] == [
+        n.key for n in before.stereo_pairs.values()
+    ]
+    # a dataset option the file does not give reaches the pairs through their declared reads
+    cy = plan({**DS.DEFAULT_PARAMS, "path": str(moved), "cy": 50.0})
+    assert all(cy.stereo_pairs[n].key != after.stereo_pairs[n].key for n in after.views)
+    assert run(cy.stereo_pairs["p0"]).K[1, 2] == 50.0
 
 
 def test_pipeline_run_on_a_folder_of_pairs(tmp_path):
-    from pipeline.app import run
+    from pipeline.app import run as run_pipeline
 
     data = tmp_path / "pairs"
     for k in range(3):
@@ -194,14 +211,14 @@ def test_pipeline_run_on_a_folder_of_pairs(tmp_path):
         np.save(data / "disparity" / f"p{k}.npy", np.full((H, W), float(SHIFT), np.float32))
     (data / "stereo.json").write_text(json.dumps({"focal_px": 200, "baseline_m": 0.1}))
     config = {
-        "dataset": {"impl": "tasks.dataset_stereo:plan_stereo", **DS.DEFAULT_PARAMS},
-        "ingest": {"impl": "tasks.ingest:plan_ingest", "max_size": None, "min_images": 1},
-        "stereo": {"impl": "tasks.stereo:plan_sgbm", **S.DEFAULT_PARAMS},
+        "dataset": {"impl": "tasks.datasets.stereo:plan_stereo", **DS.DEFAULT_PARAMS},
+        "ingest": {"impl": "tasks.sparse.ingest:plan_ingest", "max_size": None, "min_images": 1},
+        "stereo": {"impl": "tasks.dense.stereo:plan_sgbm", **SGBM},
         "cache": {"root": str(tmp_path / "cache")},
         "cluster": {"kind": "threads", "workers": 2},
     }
     config["dataset"]["path"] = str(data)
-    man = run(config, tmp_path / "run")
+    man = run_pipeline(config, tmp_path / "run")
     labels = {t["name"] for t in man["tasks"]}
     assert {"stereo.sgbm[p0]", "dataset.stereo_pair[p2]", "stereo.metrics"} <= labels
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
@@ -211,12 +228,9 @@ def test_pipeline_run_on_a_folder_of_pairs(tmp_path):
 
 @needs_data("middlebury_stereo")
 def test_middlebury_folder_scales_as_the_benchmark():
-    g = _G()
-    out = DS.plan_stereo(
-        {**DS.DEFAULT_PARAMS, "path": str(DATA / "middlebury_stereo"), "pairs": ["tsukuba"]}, g
-    )
-    assert [v["name"] for v in out["views"]] == ["tsukuba"]
-    pair = _run(*g.tasks[0])
+    out = plan({**DS.DEFAULT_PARAMS, "path": str(DATA / "middlebury_stereo"), "pairs": ["tsukuba"]})
+    assert list(out.views) == ["tsukuba"]
+    pair = run(out.stereo_pairs["tsukuba"])
     _, _, gt, _ = S.read_middlebury_pair(DATA / "middlebury_stereo" / "tsukuba")
     np.testing.assert_array_equal(pair.gt_disparity_px, gt)  # disp3.pgm at 16 per px
     assert np.nanmax(pair.gt_disparity_px) == 14.0

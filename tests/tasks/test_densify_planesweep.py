@@ -1,4 +1,4 @@
-"""Tests of tasks.densify_planesweep: the sweep on synthetic scenes, the filter, the wiring.
+"""Tests of tasks.dense.planesweep: the sweep on synthetic scenes, the filter, the wiring.
 
 Fast tests build two- to four-view scenes of textured rectangles with a tiny numpy ray caster
 (:func:`render_rects`) at 320x240; the end-to-end runs on the built-in scene (caching per
@@ -7,19 +7,16 @@ depth map, resume after a kill) are marked ``slow``.
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
-import time
-
 import cv2
 import numpy as np
 import pytest
 
-from tasks import densify_planesweep as dp
-from tasks.artifacts import DepthMap, InputError
-from tasks.geometry import intrinsics, look_at
+from pipeline.taskdef import defaults
+from tasks.core.artifacts import DepthMap, InputError
+from tasks.core.geometry import backproject_map, intrinsics, look_at
+from tasks.core.image import colourise
+from tasks.dense import planesweep as dp
+from tests.tasks.planning import stand_in
 
 W, H = 320, 240
 K = intrinsics(262.5, 262.5, 159.5, 119.5)
@@ -102,12 +99,17 @@ def _sweep(rects, offsets, near=0.6, far=2.0, params=None):
     views = [render_rects(K, P, W, H, rects) for P in poses]
     srcs = [(im, K, P) for (im, _), P in zip(views[1:], poses[1:])]
     depth, conf, normals = dp.compute_depth_map(
-        views[0][0], K, poses[0], srcs, near, far, params or {}
+        views[0][0], K, poses[0], srcs, near, far, _p(**(params or {}))
     )
     return depth, conf, normals, views[0][1], poses
 
 
 FAST = {"num_depths": 48}
+
+
+def _p(**overrides) -> dict:
+    """The stage's defaults with ``overrides``: what a run passes to the functions."""
+    return defaults(dp.PlanesweepDensifyConfig, **overrides)
 
 
 # ------------------------------------------------------------------------------------------
@@ -126,7 +128,7 @@ def test_plane_homography_and_per_pixel_warp_agree():
     assert both.mean() > 0.5
     assert np.abs(a - b)[both].max() < 2e-3
     # the homography maps a ref pixel to where its 3D point on z = 1.3 projects
-    from tasks.geometry import backproject, project
+    from tasks.core.geometry import backproject, project
 
     X = backproject(K, poses[0], np.array([[100.0, 80.0]]), np.array([1.3]))
     uv, _ = project(K, poses[1], X)
@@ -233,9 +235,9 @@ def test_textureless_pixels_and_roi_are_unknown():
     views = [render_rects(K, P, W, H, rects) for P in poses]
     roi = (np.hstack([np.eye(3), np.zeros((3, 1))]), np.array([-0.1, -1, -1]), np.array([1, 1, 1]))
     depth, _, _ = dp.compute_depth_map(
-        views[0][0], K, poses[0], [(views[1][0], K, poses[1])], 0.6, 2.0, FAST, roi=roi
+        views[0][0], K, poses[0], [(views[1][0], K, poses[1])], 0.6, 2.0, _p(**FAST), roi=roi
     )
-    X = dp.backproject_map(depth, K, poses[0])
+    X = backproject_map(depth, K, poses[0])
     ok = np.isfinite(depth)
     assert ok.mean() > 0.3
     assert X[ok][:, 0].min() >= -0.1 - 1e-6
@@ -264,7 +266,7 @@ def test_consistency_filter_keeps_agreeing_depths_only():
     ref = gts[0].copy()
     ref[50:90, 100:160] *= 1.05  # wrong by 5 %
     maps = [_depth_map(f"v{k}", d, P) for k, (d, P) in enumerate(zip([ref, *gts[1:]], poses))]
-    p = {"min_consistent": 2, "average_consistent": False}
+    p = _p(min_consistent=2, average_consistent=False)
     out = dp.consistency_filter(maps[0], maps[1:], p)
     assert np.isnan(out.depth_z_m[55:85, 105:155]).all()
     inner = out.depth_z_m[120:200, 100:220]
@@ -272,15 +274,125 @@ def test_consistency_filter_keeps_agreeing_depths_only():
     assert np.allclose(inner[np.isfinite(inner)], gts[0][120:200, 100:220][np.isfinite(inner)])
     # one view only: needs min_consistent=1
     assert np.isnan(dp.consistency_filter(maps[0], maps[1:2], p).depth_z_m).all()
-    one = dp.consistency_filter(maps[0], maps[1:2], {"min_consistent": 1})
+    one = dp.consistency_filter(maps[0], maps[1:2], _p(min_consistent=1))
     assert np.isfinite(one.depth_z_m).mean() > 0.3
     assert out.method.endswith("+filter") and out.units == "m"
 
 
 def test_colourise_marks_unknown_black():
-    img = dp.colourise(np.array([[np.nan, 1.0], [2.0, 3.0]]))
+    img = colourise(np.array([[np.nan, 1.0], [2.0, 3.0]]))
     assert img.shape == (2, 2, 3) and img.dtype == np.uint8
     assert (img[0, 0] == 0).all() and img[1, 1].any()
+
+
+# ------------------------------------------------------------------------------------------
+# Planning: which tasks, their data and the values in their keys (stand-in upstream stages)
+# ------------------------------------------------------------------------------------------
+
+
+_fake_image = stand_in("test.image")
+
+
+_fake_model = stand_in("test.model")
+
+
+_fake_select = stand_in("test.select")
+
+
+VIEWS = ["v0", "v1", "v2", "v3"]
+ROI = np.hstack([2.0 * np.eye(3), np.ones((3, 1))])
+
+
+def selection():
+    """v0 and v1 see each other, v2 has no source view (skipped), v3 is not used."""
+    from tasks.core.artifacts import ViewSelection
+
+    return ViewSelection(
+        names=VIEWS,
+        used=np.array([True, True, True, False]),
+        sources=np.array([[1, 2], [0, -1], [-1, -1], [0, 1]], np.int32),
+        scores=np.ones((4, 2)),
+        depth_min_m=np.array([0.5, 0.6, 0.5, 0.5]),
+        depth_max_m=np.array([2.0, 2.5, 2.0, 2.0]),
+        roi_from_model=ROI,
+        roi_min=[-1.0, -1.0, -1.0],
+        roi_max=[1.0, 1.0, 1.0],
+    )
+
+
+def plan_fake_ingest(cfg: dict, g):
+    from tasks.core.outputs import IngestOutput
+
+    images = g.map(_fake_image, {v: {"params": {"v": v}} for v in VIEWS})
+    return IngestOutput(images=images, meta=g.task(_fake_model, label="test.meta"))
+
+
+def plan_fake_sfm(cfg: dict, g):
+    from tasks.core.outputs import SfmOutput
+
+    ing = g.stage("ingest")
+    model = g.task(_fake_model, inputs={"images": list(ing.images.values())})
+    return SfmOutput(features={}, matches=model, model=model, metrics=model)
+
+
+def plan_fake_views(cfg: dict, g):
+    from tasks.core.outputs import ViewsOutput
+
+    node = g.task(_fake_select, inputs={"model": g.stage("sfm").model})
+    if not g.store.exists(node.key):
+        g.store.write(node.key, selection())
+    return ViewsOutput(selection=node)
+
+
+def _plan(store_root, **values):
+    from pipeline.graph import GraphBuilder
+    from pipeline.store import Store
+
+    here = "tests.tasks.test_densify_planesweep"
+    g = GraphBuilder(
+        config={
+            "ingest": {"impl": f"{here}:plan_fake_ingest"},
+            "sfm": {"impl": f"{here}:plan_fake_sfm"},
+            "views": {"impl": f"{here}:plan_fake_views"},
+            "densify": {"impl": "tasks.dense.planesweep:plan_planesweep", **_p(**values)},
+        },
+        store=Store(store_root),
+    )
+    return g.stage("densify")
+
+
+def _keys(nodes: dict) -> list:
+    return [n.key for n in nodes.values()]
+
+
+def test_planner_declares_one_depth_and_one_filter_task_per_view(tmp_path):
+    out = _plan(tmp_path, export_views=1)
+    assert list(out.raw_depth_maps) == list(out.depth_maps) == ["v0", "v1"]  # v2: no source
+    d0 = out.raw_depth_maps["v0"]
+    assert d0.label == "densify.depth[v0]" and d0.view == "v0"
+    assert d0.params["sources"] == ["v1", "v2"]
+    assert (d0.params["depth_min"], d0.params["depth_max"]) == (0.5, 2.0)
+    assert np.allclose(d0.params["roi_from_model"], ROI) and d0.params["roi_max"] == [1.0] * 3
+    filter_keys = {"min_consistent", "max_reproj_px", "max_rel_depth", "min_confidence"}
+    assert not (filter_keys | {"average_consistent", "export_views"}) & set(d0.params)
+    assert {"num_depths", "window", "min_ncc"} <= set(d0.params)
+    f0, f1 = out.depth_maps["v0"], out.depth_maps["v1"]
+    assert set(f0.params) == filter_keys | {"average_consistent"}
+    assert f0.inputs["neighbours"] == [out.raw_depth_maps["v1"]]  # v2 has no depth map
+    assert f1.inputs["neighbours"] == [d0]
+    assert f0.exports is dp.export_depth_images and f1.exports is None  # export_views=1
+
+
+def test_planner_values_change_the_keys_of_the_tasks_that_read_them(tmp_path):
+    out = _plan(tmp_path)
+    inert = _plan(tmp_path, export_views=0)  # pictures only: no result changes
+    assert _keys(inert.raw_depth_maps) == _keys(out.raw_depth_maps)
+    assert _keys(inert.depth_maps) == _keys(out.depth_maps)
+    filt = _plan(tmp_path, min_consistent=2)
+    assert _keys(filt.raw_depth_maps) == _keys(out.raw_depth_maps)
+    assert all(a != b for a, b in zip(_keys(filt.depth_maps), _keys(out.depth_maps)))
+    sweep = _plan(tmp_path, num_depths=32)
+    assert all(a != b for a, b in zip(_keys(sweep.raw_depth_maps), _keys(out.raw_depth_maps)))
 
 
 # ------------------------------------------------------------------------------------------
@@ -350,31 +462,15 @@ def test_excluding_a_view_recomputes_only_the_changed_depth_maps(tmp_path):
 
 @pytest.mark.slow
 def test_rerun_after_a_kill_computes_only_the_missing_depth_maps(tmp_path):
-    from tests.conftest import REPO, cli
+    from tests.conftest import cli, kill_after
 
     cache = tmp_path / "cache"
     common = [*SMALL, f"cache.root={cache}", "cluster.workers=1"]
     # first fill the cache up to the depth maps' inputs (SfM), so the kill lands in densify
     cli(*UPSTREAM, f"cache.root={cache}", f"hydra.run.dir={tmp_path / 'warm'}")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "pipeline", *common, f"hydra.run.dir={tmp_path / 'killed'}"],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,
+    done = kill_after(
+        *common, f"hydra.run.dir={tmp_path / 'killed'}", marker="done densify.depth[", count=2
     )
-    done = 0
-    deadline = time.monotonic() + 600
-    assert proc.stdout is not None
-    for line in proc.stdout:
-        if "done densify.depth[" in line:
-            done += 1
-            if done == 2:
-                os.killpg(proc.pid, signal.SIGKILL)
-                break
-        assert time.monotonic() < deadline
-    proc.wait(timeout=60)
     assert done == 2
     cli(*common, f"hydra.run.dir={tmp_path / 'resumed'}")
     st = _depth_statuses(tmp_path / "resumed")

@@ -1,4 +1,4 @@
-"""Tests of ``densify=pmvs`` (tasks/densify_pmvs.py).
+"""Tests of ``densify=pmvs`` (tasks/dense/pmvs.py).
 
 Fast tests use tiny synthetic inputs with known answers: three pinhole cameras looking at a
 textured plane rendered with numpy (ray-plane intersection, bilinear texture look-up), so the
@@ -11,9 +11,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks import densify_pmvs as pm
-from tasks.artifacts import InputError, PointCloud
-from tasks.geometry import camera_center, intrinsics, look_at
+from pipeline.taskdef import defaults
+from tasks.core.artifacts import InputError, PointCloud
+from tasks.core.geometry import camera_center, intrinsics, look_at
+from tasks.dense import pmvs as pm
+from tests.tasks.planning import stand_in
 
 W, H = 96, 72
 K = intrinsics(90.0, 90.0, (W - 1) / 2, (H - 1) / 2)
@@ -68,9 +70,8 @@ def _scene(normal=(0.0, 0.0, -1.0), depth=1.0):
 
 
 def _params(**kw):
-    p = dict(pm.DEFAULT_PARAMS)
-    p.update(kw)
-    return p
+    """The stage's defaults with ``kw``: what a run passes to the functions."""
+    return defaults(pm.PmvsDensifyConfig, **kw)
 
 
 def test_ncc_identical_is_one_and_invariant_to_gain_offset():
@@ -204,9 +205,104 @@ def test_per_view_filter_removes_outlier_cell():
 
 def test_bad_params_raise():
     with pytest.raises(InputError):
-        pm._params({"patch_size": 4})
-    with pytest.raises(ValueError):
-        pm._params({"nonsense": 1})
+        pm.check_params(_params(patch_size=4))
+    with pytest.raises(InputError):
+        pm.densify_view(*_scene()[0][:1], [], np.zeros((0, 3)), _params(cell_size=0))
+    with pytest.raises(KeyError):
+        _params(nonsense=1)
+
+
+def test_patches_ply_has_normals_colours_and_quality(tmp_path):
+    from tasks.io.ply import read_ply
+
+    cloud = _cloud(np.array([[0.0, 0.1, 1.0], [0.2, 0.0, 1.1]]), [[0, 0, -1.0]] * 2, 0, [1])
+    cloud.colors[:] = [[10, 20, 30], [40, 50, 60]]
+    cloud.score[:] = [0.5, 0.75]
+    assert pm.export_patches(cloud, tmp_path) == {"patches_ply": "patches.ply"}
+    ply = read_ply(tmp_path / "patches.ply")
+    np.testing.assert_array_equal(ply["vertices"], cloud.points_xyz.astype(np.float64))
+    np.testing.assert_array_equal(ply["normals"], cloud.normals.astype(np.float64))
+    np.testing.assert_array_equal(ply["colors"], cloud.colors)
+    assert ply["extra"]["quality"].dtype == np.float32
+    np.testing.assert_array_equal(ply["extra"]["quality"], cloud.score)
+
+
+# ------------------------------------------------------------------------------------------
+# Planning (stand-in upstream stages: the tasks are declared, never run)
+# ------------------------------------------------------------------------------------------
+
+
+_fake = stand_in("test.node")
+
+
+def plan_fake_ingest(cfg: dict, g):
+    from tasks.core.outputs import IngestOutput
+
+    from .test_densify_planesweep import VIEWS
+
+    images = g.map(_fake, {v: {"params": {"image": v}} for v in VIEWS})
+    return IngestOutput(images=images, meta=g.task(_fake, label="test.meta"))
+
+
+def plan_fake_sfm(cfg: dict, g):
+    from tasks.core.outputs import SfmOutput
+
+    ing = g.stage("ingest")
+    features = {v: g.task(_fake, params={"features": v}, label=f"f[{v}]") for v in ing.images}
+    model = g.task(_fake, inputs={"images": list(ing.images.values())}, label="test.model")
+    matches = g.task(_fake, inputs={"features": list(features.values())}, label="test.matches")
+    return SfmOutput(features=features, matches=matches, model=model, metrics=model)
+
+
+def _plan(store_root, views: bool = True, **values):
+    from pipeline.graph import GraphBuilder
+    from pipeline.store import Store
+
+    here = "tests.tasks.test_densify_pmvs"
+    config = {
+        "ingest": {"impl": f"{here}:plan_fake_ingest"},
+        "sfm": {"impl": f"{here}:plan_fake_sfm"},
+        "densify": {"impl": "tasks.dense.pmvs:plan_pmvs", **_params(**values)},
+    }
+    if views:
+        config["views"] = {"impl": "tests.tasks.test_densify_planesweep:plan_fake_views"}
+    return GraphBuilder(config=config, store=Store(store_root)).stage("densify")
+
+
+def test_planner_declares_patches_per_view_then_the_global_filter(tmp_path):
+    out = _plan(tmp_path, min_views=2)
+    assert list(out.patches) == ["v0", "v1"]  # v2 has no source view, v3 is not used
+    p0 = out.patches["v0"]
+    assert p0.label == "densify.patches[v0]" and p0.params["sources"] == ["v1", "v2"]
+    assert [n.label for n in p0.inputs["features"]] == ["f[v0]", "f[v1]", "f[v2]"]
+    assert "roi_from_model" in p0.params and "visibility_filter" not in p0.params
+    assert out.cloud.label == "densify.pmvs" and out.cloud.exports is pm.export_patches
+    assert out.cloud.inputs["patches"] == list(out.patches.values())
+    assert "patch_size" not in out.cloud.params and "depth_tolerance" in out.cloud.params
+    assert out.metrics.inputs["cloud"] is out.cloud
+    # at most num_sources source views per reference view: fewer inputs, other keys
+    one = _plan(tmp_path, min_views=2, num_sources=1)
+    assert one.patches["v0"].params["sources"] == ["v1"]
+    assert one.patches["v0"].key != p0.key
+    # a global-filter value leaves the per-view patches cached
+    glob = _plan(tmp_path, min_views=2, depth_tolerance=0.02)
+    assert [n.key for n in glob.patches.values()] == [n.key for n in out.patches.values()]
+    assert glob.cloud.key != out.cloud.key
+    # min_views=3 needs 2 source views: only v0 has them, and 2 views are needed
+    with pytest.raises(InputError, match="1 view"):
+        _plan(tmp_path, min_views=3)
+    with pytest.raises(InputError, match="patch_size"):
+        _plan(tmp_path, patch_size=4)
+
+
+def test_planner_selects_views_itself_without_a_views_stage(tmp_path):
+    from pipeline.graph import PlanIncomplete
+
+    with pytest.raises(PlanIncomplete) as exc:  # a dry run: the selection is not computed
+        _plan(tmp_path, views=False)
+    node = exc.value.node
+    assert node.label == "densify.views" and node.fn is pm._views_task and node.params == {}
+    assert [n.label for n in node.inputs.values()] == ["test.model", "test.meta"]
 
 
 # ------------------------------------------------------------------------------------------
@@ -216,19 +312,25 @@ def test_bad_params_raise():
 
 def _indoor_config(cache: str) -> dict:
     """The built-in scene at 320x240 (24 views, for SfM); densify uses 6 consecutive views."""
-    import tasks.scene
-    import tasks.sfm
-    import tasks.views
+    import tasks.datasets.indoor
+    import tasks.sparse.sfm
+    import tasks.sparse.views
 
-    sfm = {k: tasks.sfm.DEFAULT_PARAMS[k] for k in tasks.sfm.CONFIG_KEYS}
-    scene = {**tasks.scene.DEFAULT_PARAMS, "width": 320, "height": 240, "fx": 262.5, "fy": 262.5}
-    views = {**tasks.views.DEFAULT_PARAMS, "subset": [f"view_{i:03d}" for i in range(6)]}
+    sfm = dict(tasks.sparse.sfm.DEFAULT_PARAMS)
+    scene = {
+        **tasks.datasets.indoor.DEFAULT_PARAMS,
+        "width": 320,
+        "height": 240,
+        "fx": 262.5,
+        "fy": 262.5,
+    }
+    views = {**tasks.sparse.views.DEFAULT_PARAMS, "subset": [f"view_{i:03d}" for i in range(6)]}
     return {
-        "dataset": {"impl": "tasks.scene:plan_indoor", **scene},
-        "ingest": {"impl": "tasks.ingest:plan_ingest", "max_size": None, "min_images": 3},
-        "sfm": {"impl": "tasks.sfm:plan_known_poses", **sfm},
-        "views": {"impl": "tasks.views:plan_views", **views},
-        "densify": {"impl": "tasks.densify_pmvs:plan_pmvs", **pm.DEFAULT_PARAMS},
+        "dataset": {"impl": "tasks.datasets.indoor:plan_indoor", **scene},
+        "ingest": {"impl": "tasks.sparse.ingest:plan_ingest", "max_size": None, "min_images": 3},
+        "sfm": {"impl": "tasks.sparse.sfm:plan_known_poses", **sfm},
+        "views": {"impl": "tasks.sparse.views:plan_views", **views},
+        "densify": {"impl": "tasks.dense.pmvs:plan_pmvs", **pm.DEFAULT_PARAMS},
         "cache": {"root": cache},
         "cluster": {"kind": "threads", "workers": 2},
     }
@@ -239,7 +341,7 @@ def test_indoor_end_to_end(tmp_path):
     """Known poses, 6 reference views: the cloud lies on the GT surface (median < 2 mm)."""
     from pipeline.app import run
     from pipeline.store import Store
-    from tasks._o3d import import_open3d
+    from tasks.core.o3d import import_open3d
 
     cfg = _indoor_config(str(tmp_path / "cache"))
     man = run(cfg, tmp_path / "run")
@@ -280,4 +382,4 @@ def test_cli_composes_pmvs(tmp_path):
         "--cfg",
         "job",
     )
-    assert "tasks.densify_pmvs:plan_pmvs" in proc.stdout and "cell_size: 3" in proc.stdout
+    assert "tasks.dense.pmvs:plan_pmvs" in proc.stdout and "cell_size: 3" in proc.stdout

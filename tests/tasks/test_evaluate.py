@@ -1,4 +1,4 @@
-"""Tests of tasks.evaluate: alignment, sampling, distances, visibility, scores."""
+"""Tests of tasks.core.evaluation: alignment, sampling, distances, visibility, scores."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from tasks import evaluate as ev
-from tasks.geometry import compose, intrinsics, look_at
+from tasks.core import evaluation as ev
+from tasks.core.geometry import compose, intrinsics, look_at
 
 SQUARE_V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float64)
 SQUARE_F = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
@@ -47,6 +47,48 @@ def test_similarity_from_cameras_recovers_scale_rotation_translation():
     assert np.allclose(ev.apply_similarity(pts, s2, R2, t2), s * pts @ R.T + t)
     with pytest.raises(ValueError, match="need 3"):
         ev.similarity_from_cameras(model[:2], poses[:2])
+
+
+def test_model_to_world_similarity_matches_views_by_name():
+    from tasks.core.artifacts import DatasetMeta, SparseModel
+
+    rng = np.random.default_rng(3)
+    poses = np.stack([look_at(rng.normal(size=3) * 3, [0, 0, 0]) for _ in range(6)])
+    R, _ = cv2.Rodrigues(np.array([-0.2, 0.5, 0.1]))
+    s, t = 2.5, np.array([0.3, -1.0, 0.2])
+    model_poses = []
+    for P in poses:  # x_model = R^T (x - t) / s
+        c = -P[:, :3].T @ P[:, 3]
+        Rm = P[:, :3] @ R
+        model_poses.append(compose(Rm, -Rm @ (R.T @ (c - t) / s)))
+    names = [f"v{i}" for i in range(6)]
+    registered = np.array([1, 1, 0, 1, 1, 1], bool)
+    model = SparseModel(
+        names=names,
+        width=[10] * 6,
+        height=[10] * 6,
+        registered=registered,
+        K=np.repeat(np.eye(3)[None], 6, 0),
+        cam_from_world=np.stack(model_poses),
+    )
+    order = [4, 0, 5, 2, 1]  # the dataset lists the views in another order, v3 unknown
+    meta = DatasetMeta(
+        names=[names[i] for i in order],
+        width=[10] * 5,
+        height=[10] * 5,
+        camera_group=["default"] * 5,
+        cam_from_world=poses[order],
+        poses_known=True,
+    )
+    s2, R2, t2 = ev.model_to_world_similarity(model, meta)
+    assert s2 == pytest.approx(s) and np.allclose(R2, R) and np.allclose(t2, t)
+    # the same numbers as the similarity of the views both know (registered, v0 v1 v4 v5)
+    both = [0, 1, 4, 5]
+    ref = ev.similarity_from_cameras(np.stack(model_poses)[both], poses[both])
+    assert s2 == ref[0] and np.array_equal(R2, ref[1]) and np.array_equal(t2, ref[2])
+    model.registered = np.array([1, 0, 0, 1, 0, 1], bool)  # v0 and v5 only: too few
+    with pytest.raises(ValueError, match="need 3"):
+        ev.model_to_world_similarity(model, meta)
 
 
 def test_sample_surface_is_uniform_on_the_mesh():

@@ -1,4 +1,5 @@
-"""Tests of tasks.fuse: fusion of synthetic depth maps, PLY export, metrics; e2e runs (slow)."""
+"""Tests of tasks.fusion.depth: fusion of synthetic depth maps, PLY export, metrics, the planner;
+e2e runs (slow)."""
 
 from __future__ import annotations
 
@@ -7,10 +8,20 @@ import time
 import numpy as np
 import pytest
 
-from tasks import fuse
-from tasks.artifacts import DatasetMeta, DepthMap, InputError, PointCloud, SparseModel
-from tasks.geometry import camera_center, intrinsics, look_at
+from pipeline.taskdef import Params, defaults, task
+from tasks.core.artifacts import DatasetMeta, DepthMap, InputError, PointCloud, SparseModel
+from tasks.core.geometry import camera_center, intrinsics, look_at
+from tasks.fusion import depth as fuse
 from tests.conftest import needs_data
+from tests.tasks.planning import other_value
+
+
+def params_of(reads=fuse.FUSE_READS, **overrides) -> Params:
+    """fuse=depth's defaults with ``overrides``, only the values ``reads`` declares (as a task
+    gets them: reading anything else fails)."""
+    values = defaults(fuse.DepthFuseConfig, **overrides)
+    return Params({k: values[k] for k in reads}, "test")
+
 
 W, H = 160, 120
 K = intrinsics(140.0, 140.0, 79.5, 59.5)
@@ -57,7 +68,7 @@ def views_of_plane(n: int = 3):
 
 def test_fused_points_lie_on_the_plane_with_normals_and_colours():
     maps, colours, _ = views_of_plane()
-    cloud = fuse.fuse_depth_maps(maps, colours, {"min_views": 2})
+    cloud = fuse.fuse_depth_maps(maps, colours, params_of(min_views=2))
     assert isinstance(cloud, PointCloud) and len(cloud.points_xyz) > 1000
     assert np.abs(cloud.points_xyz[:, 2]).max() < 1e-5
     assert np.allclose(cloud.normals[:, 2], 1.0, atol=1e-4)  # world +z, towards the cameras
@@ -78,13 +89,13 @@ def test_min_views_drops_what_only_one_map_sees():
     maps, colours, _ = views_of_plane(2)
     lonely = maps[0].depth_z_m.copy()
     maps[1].depth_z_m[:] = np.nan  # the second map sees nothing
-    assert len(fuse.fuse_depth_maps(maps, colours, {"min_views": 2}).points_xyz) == 0
-    one = fuse.fuse_depth_maps(maps, colours, {"min_views": 1})
+    assert len(fuse.fuse_depth_maps(maps, colours, params_of(min_views=2)).points_xyz) == 0
+    one = fuse.fuse_depth_maps(maps, colours, params_of(min_views=1))
     assert len(one.points_xyz) > 0.5 * np.isfinite(lonely).sum() / 4
     # a map that disagrees by 5 % is no support
     maps, colours, _ = views_of_plane(2)
     maps[1].depth_z_m *= 1.05
-    assert len(fuse.fuse_depth_maps(maps, colours, {"min_views": 2}).points_xyz) == 0
+    assert len(fuse.fuse_depth_maps(maps, colours, params_of(min_views=2)).points_xyz) == 0
 
 
 def test_roi_and_voxel_size():
@@ -94,27 +105,27 @@ def test_roi_and_voxel_size():
         np.array([-0.1, -0.1, -1]),
         np.array([0.1, 0.1, 1]),
     )
-    cloud = fuse.fuse_depth_maps(maps, colours, {}, roi=roi)
+    cloud = fuse.fuse_depth_maps(maps, colours, params_of(), roi=roi)
     assert len(cloud.points_xyz) > 100
     assert np.all(np.abs(cloud.points_xyz[:, :2]) <= 0.1 + 1e-6)
-    coarse = fuse.fuse_depth_maps(maps, colours, {"voxel_size": 0.02}, roi=roi)
+    coarse = fuse.fuse_depth_maps(maps, colours, params_of(voxel_size=0.02), roi=roi)
     assert len(coarse.points_xyz) <= 11 * 11 * 2
     with pytest.raises(InputError):
-        fuse.fuse_depth_maps([], [], {})
+        fuse.fuse_depth_maps([], [], params_of())
 
 
 def test_pycolmap_fusion_on_the_same_maps():
     maps, colours, _ = views_of_plane()
-    cloud = fuse.fuse_with_colmap(maps, colours, {"min_views": 2})
+    cloud = fuse.fuse_with_colmap(maps, colours, params_of(min_views=2))
     assert len(cloud.points_xyz) > 500
     assert np.abs(cloud.points_xyz[:, 2]).max() < 2e-3
 
 
 def test_ply_has_normals_and_colours(tmp_path):
-    from tasks._o3d import import_open3d
+    from tasks.core.o3d import import_open3d
 
     maps, colours, _ = views_of_plane()
-    cloud = fuse.fuse_depth_maps(maps, colours, {})
+    cloud = fuse.fuse_depth_maps(maps, colours, params_of())
     path = tmp_path / "dense.ply"
     fuse.write_cloud_ply(cloud, path)
     head = path.read_bytes()[:400].decode("ascii", "replace")
@@ -135,7 +146,7 @@ def test_dense_metrics_in_metres_after_alignment():
         dm.depth_z_m = dm.depth_z_m * s
         dm.cam_from_world = P
         dm.units = "model"
-    cloud = fuse.fuse_depth_maps(maps, colours, {})
+    cloud = fuse.fuse_depth_maps(maps, colours, params_of())
     n = len(poses)
     model = SparseModel(
         names=[m.name for m in maps],
@@ -165,12 +176,198 @@ def test_dense_metrics_in_metres_after_alignment():
         roi_max=[0.3, 0.3, 0.1],
     )
     gt_depths = {dm.name: dm.depth_z_m / s for dm in maps}
-    m = fuse.dense_metrics(cloud, model, meta, maps, gt_depths, {"tau_m": 0.01})
+    m = fuse.dense_metrics(
+        cloud, model, meta, maps, gt_depths, params_of(fuse.EVAL_READS, tau_m=0.01)
+    )
     assert m["dense.scale_to_gt"] == pytest.approx(2.0)
     assert m["dense.accuracy_median_m"] < 1e-5
     assert m["dense.depth_absrel"] < 1e-5 and m["dense.depth_within_1pct"] == 1.0
     assert m["dense.floor.completeness"] > 0.9 and m["dense.textured.fscore"] > 0.9
     assert m["dense.points"] == len(cloud.points_xyz) and m["dense.tau_m"] == 0.01
+
+
+# ------------------------------------------------------------------------------------------
+# Planners: fake upstream stages (typed outputs of placeholder tasks; nothing runs)
+# ------------------------------------------------------------------------------------------
+
+VIEWS = ["a", "b", "c", "d"]
+
+
+@task("fake.node", version="1")
+def _fake(params):  # pragma: no cover - planned, never run
+    raise AssertionError("fake tasks are not run")
+
+
+def _nodes(g, what: str, views=VIEWS) -> dict:
+    return {
+        v: g.task(_fake, params={"what": what, "view": v}, view=v, label=f"{what}[{v}]")
+        for v in views
+    }
+
+
+def _one(g, what: str):
+    return g.task(_fake, params={"what": what}, label=what)
+
+
+def plan_fake_dataset(cfg, g):
+    from tasks.core.outputs import DatasetOutput, ViewInput
+
+    gt = cfg["ground_truth"]
+    renders = _nodes(g, "render") if gt else {}
+    frames = _nodes(g, "depth_frame") if cfg["depth_frames"] else {}
+    return DatasetOutput(
+        meta=_one(g, "dataset_meta"),
+        views={v: ViewInput(name=v, render=renders.get(v)) for v in VIEWS},
+        ground_truth=gt,
+        renders=renders,
+        depth_frames=frames,
+    )
+
+
+def plan_fake_ingest(cfg, g):
+    from tasks.core.outputs import IngestOutput
+
+    g.stage("dataset")
+    return IngestOutput(images=_nodes(g, "image"), meta=_one(g, "meta"))
+
+
+def plan_fake_sfm(cfg, g):
+    from tasks.core.outputs import SfmOutput
+
+    g.stage("ingest")
+    return SfmOutput(
+        features={},
+        matches=_one(g, "matches"),
+        model=_one(g, "model"),
+        metrics=_one(g, "sfm_metrics"),
+    )
+
+
+def plan_fake_densify(cfg, g):
+    from tasks.core.outputs import DensifyOutput
+
+    g.stage("sfm")
+    maps = _nodes(g, "depth_map", VIEWS[:3]) if cfg["depth_maps"] else {}
+    return DensifyOutput(selection=_one(g, "selection"), depth_maps=maps)
+
+
+def plan_fake_depth_camera(cfg, g):
+    from tasks.core.outputs import DepthCameraOutput
+
+    return DepthCameraOutput(
+        filtered=_nodes(g, "dc_filtered"),
+        registrations=_nodes(g, "dc_register"),
+        scale=_one(g, "dc_scale"),
+        frames=_nodes(g, "dc_frame"),
+        metric=not g.configured("sfm"),
+    )
+
+
+def plan_fake_stereo(cfg, g):
+    from tasks.core.outputs import StereoOutput
+
+    return StereoOutput(depths=_nodes(g, "stereo_depth", VIEWS[1:]), metrics=_one(g, "st_m"))
+
+
+def fake_config(fuse_impl: str, fuse_values: dict, *, gt=True, depth_frames=False, **stages):
+    here = "tests.tasks.test_fuse"
+    cfg = {
+        "dataset": {
+            "impl": f"{here}:plan_fake_dataset",
+            "ground_truth": gt,
+            "depth_frames": depth_frames,
+        },
+        "ingest": {"impl": f"{here}:plan_fake_ingest"},
+        "sfm": {"impl": f"{here}:plan_fake_sfm"},
+        "densify": {"impl": f"{here}:plan_fake_densify", "depth_maps": True},
+        "fuse": {"impl": fuse_impl, **fuse_values},
+    }
+    for stage, on in stages.items():
+        if on is None:
+            cfg.pop(stage, None)
+        elif on:
+            cfg[stage] = {"impl": f"{here}:plan_fake_{stage}"}
+    return cfg
+
+
+def graph(cfg):
+    from pipeline.graph import build_graph
+
+    return build_graph(cfg)
+
+
+def by_label(g) -> dict:
+    return {n.label: n for n in g.nodes.values()}
+
+
+OTHER_VALUES = {
+    "method": "colmap",
+    "use_depth_camera": "true",
+    "use_stereo": "true",
+    "voxel_size": 0.0123,
+}
+
+
+def check_declared_values(schema_cls, make_config) -> dict:
+    """Every value of ``schema_cls`` is declared by a task of the graph ``make_config(values)``
+    plans, or inert; changing a value changes exactly the keys of the tasks that declare it
+    and of the tasks downstream of them.  Returns {value: labels of the declaring tasks}."""
+    base_values = defaults(schema_cls)
+    g0 = graph(make_config(base_values))
+    declared = {}
+    for key, value in base_values.items():
+        g1 = graph(make_config({**base_values, key: other_value(key, value, OTHER_VALUES)}))
+        old = set(g0.nodes)
+        changed = {n.label for k, n in g1.nodes.items() if k not in old}
+        readers = {n.label for n in g1.nodes.values() if f"fuse.{key}" in n.reads}
+        declared[key] = readers
+        if key in schema_cls.__inert__:
+            assert not changed and not readers, (key, changed)
+            continue
+        # a changed task declares the value or has a changed input
+        for k, n in g1.nodes.items():
+            if k in old:
+                continue
+            ups = {u.label for u in n.upstream()}
+            assert n.label in readers or ups & changed, (key, n.label)
+        # and every declaring task changed (the value is in its key)
+        assert readers <= changed, (key, readers - changed)
+    return declared
+
+
+def test_plan_depth_reads_typed_outputs_and_declares_every_value():
+    from tasks.core.outputs import FuseOutput
+
+    g = graph(fake_config("tasks.fusion.depth:plan_depth", defaults(fuse.DepthFuseConfig)))
+    out = g.stage("fuse")
+    assert isinstance(out, FuseOutput) and out.mvs_cloud is None and out.surface is None
+    pts, met = out.cloud, out.metrics
+    assert pts.name == "fuse.points" and met.name == "dense.metrics"
+    assert [n.label for n in pts.inputs["depth_maps"]] == [f"depth_map[{v}]" for v in "abc"]
+    assert [n.label for n in pts.inputs["images"]] == [f"image[{v}]" for v in "abc"]
+    assert pts.inputs["selection"].label == "selection" and pts.inputs["model"].label == "model"
+    assert set(pts.params) == set(fuse.FUSE_READS) and set(met.params) == set(fuse.EVAL_READS)
+    assert [n.label for n in met.inputs["renders"]] == [f"render[{v}]" for v in "abc"]
+    assert met.inputs["meta"].label == "meta" and met.inputs["cloud"] is pts
+    # a dataset without ground truth: no renders to score depth against
+    g = graph(
+        fake_config("tasks.fusion.depth:plan_depth", defaults(fuse.DepthFuseConfig), gt=False)
+    )
+    assert "renders" not in g.stage("fuse").metrics.inputs
+    declared = check_declared_values(
+        fuse.DepthFuseConfig,
+        lambda values: fake_config("tasks.fusion.depth:plan_depth", values),
+    )
+    assert all(declared.values()), declared
+
+
+def test_plan_depth_needs_depth_maps():
+    from pipeline.graph import PlanError
+
+    cfg = fake_config("tasks.fusion.depth:plan_depth", defaults(fuse.DepthFuseConfig))
+    cfg["densify"]["depth_maps"] = False
+    with pytest.raises(PlanError, match="fuse=depth fuses MVS depth maps.*densify=planesweep"):
+        graph(cfg)
 
 
 # ------------------------------------------------------------------------------------------

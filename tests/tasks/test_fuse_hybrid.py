@@ -1,4 +1,4 @@
-"""Tests of tasks.fuse_hybrid: MVS holes filled by a depth camera, free space, stereo scale,
+"""Tests of tasks.fusion.hybrid: MVS holes filled by a depth camera, free space, stereo scale,
 the source property in the PLY, planner errors (synthetic planes with known answers)."""
 
 from __future__ import annotations
@@ -6,11 +6,29 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks import fuse
-from tasks import fuse_hybrid as FH
-from tasks.artifacts import DepthMap, InputError, Metrics, PointCloud, SparseModel
-from tasks.geometry import camera_center, intrinsics, look_at
-from tasks.stereo import StereoDepth
+from pipeline.taskdef import Params, defaults, taskdef
+from tasks.core.artifacts import DepthMap, InputError, Metrics, PointCloud, SparseModel, StereoDepth
+from tasks.core.geometry import backproject_map, camera_center, intrinsics, look_at
+from tasks.fusion import depth as fuse
+from tasks.fusion import hybrid as FH
+
+
+def mvs_params(**overrides) -> Params:
+    """fuse=depth's values of fuse.points (defaults with ``overrides``)."""
+    values = defaults(fuse.DepthFuseConfig, **overrides)
+    return Params({k: values[k] for k in fuse.FUSE_READS}, "test")
+
+
+def hybrid_params(reads=FH.FUSION_READS, **overrides) -> Params:
+    """fuse=hybrid's defaults with ``overrides``, only the values ``reads`` declares."""
+    values = defaults(FH.HybridFuseConfig, **overrides)
+    return Params({k: values[k] for k in reads}, "test")
+
+
+def task_params(fn, **overrides) -> Params:
+    """What the engine gives task ``fn``: its declared values (fuse=hybrid's defaults)."""
+    return hybrid_params(taskdef(fn).reads, **overrides)
+
 
 HOLE = 0.15  # MVS has nothing on the square |x|, |y| < HOLE of the plane z = 0
 
@@ -59,7 +77,7 @@ def scene():
     mvs_maps = [
         plane_map(P, K_MVS, 160, 120, keep=outside_hole, name=f"v{k}") for k, P in enumerate(ps)
     ]
-    mvs = fuse.fuse_depth_maps(mvs_maps, [None] * 3, {"min_views": 2})
+    mvs = fuse.fuse_depth_maps(mvs_maps, [None] * 3, mvs_params(min_views=2))
     mvs.names = [f"v{k}" for k in range(3)]
     dc_maps = [plane_map(P, K_DC, 80, 60, name=f"v{k}") for k, P in enumerate(ps)]
     return ps, mvs_maps, mvs, dc_maps
@@ -69,7 +87,9 @@ def test_depth_camera_fills_exactly_the_mvs_hole(scene):
     _, mvs_maps, mvs, dc_maps = scene
     red = np.zeros((60, 80, 3), np.uint8)
     red[..., 0] = 200
-    cloud = FH.hybrid_fusion(mvs, mvs_maps, dc_maps, [red] * 3, [1, 1, 1], {}, None, [0, 1, 2])
+    cloud = FH.hybrid_fusion(
+        mvs, mvs_maps, dc_maps, [red] * 3, [1, 1, 1], hybrid_params(), None, [0, 1, 2]
+    )
     n_mvs = len(mvs.points_xyz)
     # the MVS cloud is kept as it is, first, with source 0
     np.testing.assert_array_equal(cloud.points_xyz[:n_mvs], mvs.points_xyz)
@@ -98,8 +118,8 @@ def test_depth_camera_fills_exactly_the_mvs_hole(scene):
 def test_no_points_where_mvs_has_the_surface(scene):
     _, mvs_maps, _, dc_maps = scene
     full = [plane_map(dm.cam_from_world, K_MVS, 160, 120, name=dm.name) for dm in mvs_maps]
-    mvs_full = fuse.fuse_depth_maps(full, [None] * 3, {"min_views": 2})
-    cloud = FH.hybrid_fusion(mvs_full, full, dc_maps, [None] * 3, [1, 1, 1])
+    mvs_full = fuse.fuse_depth_maps(full, [None] * 3, mvs_params(min_views=2))
+    cloud = FH.hybrid_fusion(mvs_full, full, dc_maps, [None] * 3, [1, 1, 1], hybrid_params())
     assert len(cloud.points_xyz) == len(mvs_full.points_xyz)
     assert (cloud.source == 0).all()
 
@@ -110,17 +130,17 @@ def test_points_in_front_of_the_mvs_surface_are_dropped(scene):
     # free space the MVS cameras saw through): far from any MVS point, so only the
     # visibility test can remove it
     full = [plane_map(P, K_MVS, 160, 120, name=f"v{k}") for k, P in enumerate(ps)]
-    mvs_full = fuse.fuse_depth_maps(full, [None] * 3, {"min_views": 2})
+    mvs_full = fuse.fuse_depth_maps(full, [None] * 3, mvs_params(min_views=2))
     patch = [
         plane_map(P, K_DC, 80, 60, height=0.2, keep=lambda X: ~outside_hole(X), name=f"v{k}")
         for k, P in enumerate(ps)
     ]
     kept = FH.hybrid_fusion(
-        mvs_full, full, patch, [None] * 3, [1, 1, 1], {"free_space_min_views": 99}
+        mvs_full, full, patch, [None] * 3, [1, 1, 1], hybrid_params(free_space_min_views=99)
     )
     assert len(kept.points_xyz) > len(mvs_full.points_xyz) + 50  # without the test: added
     assert (kept.source[len(mvs_full.points_xyz) :] == 1).all()
-    cloud = FH.hybrid_fusion(mvs_full, full, patch, [None] * 3, [1, 1, 1])
+    cloud = FH.hybrid_fusion(mvs_full, full, patch, [None] * 3, [1, 1, 1], hybrid_params())
     assert len(cloud.points_xyz) == len(mvs_full.points_xyz)
     viol = FH.free_space_violations(np.array([[0.0, 0.0, 0.2], [0.0, 0.0, -0.1]]), full, 0.02)
     assert viol.tolist() == [3, 0]  # in front of the plane in all three maps; behind: none
@@ -129,7 +149,7 @@ def test_points_in_front_of_the_mvs_surface_are_dropped(scene):
 def test_held_out_views_give_no_auxiliary_points(scene):
     """Only the frames of views in ``selection.used`` are fused: a held-out view's depth
     camera frame must not put its geometry into the cloud (it is evaluated against it)."""
-    from tasks.artifacts import ViewSelection
+    from tasks.core.artifacts import ViewSelection
 
     ps, mvs_maps, mvs, dc_maps = scene
     names = [f"v{k}" for k in range(3)]
@@ -145,7 +165,9 @@ def test_held_out_views_give_no_auxiliary_points(scene):
 
     def run(used, held):
         sel = ViewSelection(names=names, used=np.array(used), held_out=np.array(held))
-        return FH._hybrid_task({}, mvs, mvs_maps, [], model, sel, frames=dc_maps)
+        return FH.hybrid_task(
+            task_params(FH.hybrid_task), mvs, mvs_maps, [], model, sel, frames=dc_maps
+        )
 
     n_mvs = len(mvs.points_xyz)
     every = run([True] * 3, [False] * 3)
@@ -170,7 +192,7 @@ def test_mvs_points_the_depth_camera_sees_through_are_dropped(scene):
     see the plane behind it; the MVS points on the plane stay."""
     ps, mvs_maps, _, dc_maps = scene
     full = [plane_map(P, K_MVS, 160, 120, name=f"v{k}") for k, P in enumerate(ps)]
-    plane = fuse.fuse_depth_maps(full, [None] * 3, {"min_views": 2})
+    plane = fuse.fuse_depth_maps(full, [None] * 3, mvs_params(min_views=2))
     plane.names = [f"v{k}" for k in range(3)]
     g = np.linspace(-0.1, 0.1, 21)
     lip = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
@@ -189,7 +211,7 @@ def test_mvs_points_the_depth_camera_sees_through_are_dropped(scene):
     )
     bad = FH.contradicted_by_depth_camera(np.asarray(mvs.points_xyz, float), dc_maps, 0.003, 2)
     assert bad[n0:].all() and not bad[:n0].any()
-    cloud = FH.hybrid_fusion(mvs, full, dc_maps, [None] * 3, [1, 1, 1])
+    cloud = FH.hybrid_fusion(mvs, full, dc_maps, [None] * 3, [1, 1, 1], hybrid_params())
     assert np.abs(cloud.points_xyz[:, 2]).max() < 1e-3  # the lip is gone, the plane is kept
     assert (cloud.source == 0).sum() == n0
     # visibility lists follow the kept points
@@ -197,16 +219,18 @@ def test_mvs_points_the_depth_camera_sees_through_are_dropped(scene):
     assert cloud.vis_offsets[-1] == len(cloud.vis_views)
     np.testing.assert_array_equal(cloud.vis_views[: off[-1]], plane.vis_views)
     off_mode = FH.hybrid_fusion(
-        mvs, full, dc_maps, [None] * 3, [1, 1, 1], {"mvs_contradict_min_views": 0}
+        mvs, full, dc_maps, [None] * 3, [1, 1, 1], hybrid_params(mvs_contradict_min_views=0)
     )
     assert (off_mode.points_xyz[:, 2] > 0.04).sum() == len(lip)  # off: MVS kept as it is
 
 
 def test_consistency_needs_two_auxiliary_maps(scene):
     _, mvs_maps, mvs, dc_maps = scene
-    one = FH.hybrid_fusion(mvs, mvs_maps, dc_maps[:1], [None], [1])
+    one = FH.hybrid_fusion(mvs, mvs_maps, dc_maps[:1], [None], [1], hybrid_params())
     assert len(one.points_xyz) == len(mvs.points_xyz)
-    alone = FH.hybrid_fusion(mvs, mvs_maps, dc_maps[:1], [None], [1], {"aux_min_views": 1})
+    alone = FH.hybrid_fusion(
+        mvs, mvs_maps, dc_maps[:1], [None], [1], hybrid_params(aux_min_views=1)
+    )
     assert len(alone.points_xyz) > len(mvs.points_xyz) + 50
 
 
@@ -239,17 +263,21 @@ def test_stereo_maps_scaled_into_the_model_and_tagged(scene):
         K=np.stack([K_MVS] * 3),
         cam_from_world=np.stack(ps),
     )
-    m = FH.stereo_scale_task({}, stereo, model, mvs_maps).values
+    m = FH.stereo_scale_task(task_params(FH.stereo_scale_task), stereo, model, mvs_maps).values
     assert m["dense.stereo.scale_source"] == 2
     assert m["dense.stereo.model_per_m"] == pytest.approx(s_true, rel=1e-5)
     dc_scale = Metrics(values={"scale.model_to_m": 0.25})
-    m = FH.stereo_scale_task({}, stereo, model, mvs_maps, dc_scale).values
+    m = FH.stereo_scale_task(
+        task_params(FH.stereo_scale_task), stereo, model, mvs_maps, dc_scale
+    ).values
     assert m["dense.stereo.scale_source"] == 1 and m["dense.stereo.model_per_m"] == 4.0
     # into the model frame: on the plane again
     aux = [FH.stereo_to_model(sd, P, s_true, 0.3, "model") for sd, P in zip(stereo, ps)]
     full0 = plane_map(ps[0], K_MVS, 160, 120).depth_z_m
     np.testing.assert_allclose(aux[0].depth_z_m, full0, rtol=1e-5)
-    cloud = FH.hybrid_fusion(mvs, mvs_maps, aux, [None] * 3, [2, 2, 2], {}, None, [0, 1, 2])
+    cloud = FH.hybrid_fusion(
+        mvs, mvs_maps, aux, [None] * 3, [2, 2, 2], hybrid_params(), None, [0, 1, 2]
+    )
     n_mvs = len(mvs.points_xyz)
     assert len(cloud.points_xyz) > n_mvs + 150
     assert (cloud.source[n_mvs:] == FH.SOURCE_STEREO).all()
@@ -286,6 +314,10 @@ class _G:
     def __init__(self, config):
         self.config = config
 
+    def configured(self, stage):
+        section = self.config.get(stage)
+        return isinstance(section, dict) and bool(section.get("impl"))
+
     def stage(self, name):  # pragma: no cover - the planner must fail before any stage
         raise AssertionError(f"stage {name} planned")
 
@@ -293,15 +325,18 @@ class _G:
 def test_planner_needs_an_auxiliary_source():
     from pipeline.graph import PlanError
 
+    def cfg(**overrides):
+        return defaults(FH.HybridFuseConfig, **overrides)
+
     with pytest.raises(PlanError, match="neither is in use: add depth_camera=default"):
-        FH.plan_hybrid({}, _G({"fuse": {"impl": "tasks.fuse_hybrid:plan_hybrid"}}))
-    on = {"depth_camera": {"impl": "tasks.depth_camera:plan_depth_camera"}}
+        FH.plan_hybrid(cfg(), _G({"fuse": {"impl": "tasks.fusion.hybrid:plan_hybrid"}}))
+    on = {"depth_camera": {"impl": "tasks.dense.depth_camera:plan_depth_camera"}}
     with pytest.raises(PlanError, match="neither is in use"):
-        FH.plan_hybrid({"use_depth_camera": "false"}, _G(on))
+        FH.plan_hybrid(cfg(use_depth_camera="false"), _G(on))
     with pytest.raises(PlanError, match="use_stereo=true but no stereo stage.*stereo=sgbm"):
-        FH.plan_hybrid({"use_stereo": True}, _G(on))
+        FH.plan_hybrid(cfg(use_stereo=True), _G(on))
     with pytest.raises(InputError, match="use_stereo='maybe'"):
-        FH.plan_hybrid({"use_stereo": "maybe"}, _G(on))
+        FH.plan_hybrid(cfg(use_stereo="maybe"), _G(on))
 
 
 def _stereo_of(dm: DepthMap, model_per_m: float = 1.0) -> StereoDepth:
@@ -324,18 +359,20 @@ def test_stereo_stride_keeps_the_geometry_and_depth_camera_comes_first(scene):
     half = FH.stereo_to_model(_stereo_of(full), ps[1], 1.0, 0.0, "m", stride=2)
     assert half.depth_z_m.shape == (60, 80)
     np.testing.assert_allclose(half.depth_z_m, full.depth_z_m[::2, ::2])
-    pts = fuse.backproject_map(half.depth_z_m, half.K, half.cam_from_world)
+    pts = backproject_map(half.depth_z_m, half.K, half.cam_from_world)
     assert np.nanmax(np.abs(pts[..., 2])) < 1e-5  # still on the plane z = 0
     stereo = [
         FH.stereo_to_model(_stereo_of(plane_map(P, K_MVS, 160, 120)), P, 1.0, 0.0, "m", 2)
         for P in ps
     ]
     maps, src = dc_maps + stereo, [1, 1, 1, 2, 2, 2]
-    both = FH.hybrid_fusion(mvs, mvs_maps, maps, [None] * 6, src, {}, None, [0, 1, 2] * 2)
+    both = FH.hybrid_fusion(
+        mvs, mvs_maps, maps, [None] * 6, src, hybrid_params(), None, [0, 1, 2] * 2
+    )
     n_mvs = len(mvs.points_xyz)
     assert len(both.points_xyz) > n_mvs + 150
     assert (both.source[n_mvs:] == FH.SOURCE_DEPTH_CAMERA).all()  # all voxels have a frame
-    only_st = FH.hybrid_fusion(mvs, mvs_maps, stereo, [None] * 3, [2, 2, 2])
+    only_st = FH.hybrid_fusion(mvs, mvs_maps, stereo, [None] * 3, [2, 2, 2], hybrid_params())
     assert (only_st.source[n_mvs:] == FH.SOURCE_STEREO).all() and len(only_st.source) > n_mvs
     # stereo 1.5 % behind the depth camera (no agreement, separate voxels, but within the
     # support radius of its points): without the priority both fill the hole
@@ -346,13 +383,82 @@ def test_stereo_stride_keeps_the_geometry_and_depth_camera_comes_first(scene):
     for dm in behind:
         dm.depth_z_m = dm.depth_z_m * np.float32(1.015)
     plain = FH.hybrid_fusion(
-        mvs, mvs_maps, dc_maps + behind, [None] * 6, src, {"prefer_depth_camera": False}
+        mvs,
+        mvs_maps,
+        dc_maps + behind,
+        [None] * 6,
+        src,
+        hybrid_params(prefer_depth_camera=False),
     )
     st = plain.points_xyz[plain.source == FH.SOURCE_STEREO]
     assert len(st) > 100 and np.abs(st[:, :2]).max() < HOLE + 0.02
-    mixed = FH.hybrid_fusion(mvs, mvs_maps, dc_maps + behind, [None] * 6, src)
+    mixed = FH.hybrid_fusion(mvs, mvs_maps, dc_maps + behind, [None] * 6, src, hybrid_params())
     assert (mixed.source == FH.SOURCE_STEREO).sum() < 0.1 * len(st)
     assert (mixed.source == FH.SOURCE_DEPTH_CAMERA).sum() > 150
 
 
 # End to end on the built-in scene: tests/test_e2e_full.py
+
+
+# ------------------------------------------------------------------------------------------
+# The planner on fake upstream stages (tests/tasks/test_fuse.py): keys shared with fuse=depth
+# ------------------------------------------------------------------------------------------
+
+
+def _hybrid_graph(values=None, **stages):
+    from tests.tasks.test_fuse import by_label, fake_config, graph
+
+    values = defaults(FH.HybridFuseConfig) if values is None else values
+    g = graph(fake_config("tasks.fusion.hybrid:plan_hybrid", values, **stages))
+    return g, by_label(g)
+
+
+def test_plan_hybrid_shares_the_mvs_tasks_of_fuse_depth():
+    from tasks.core.outputs import FuseOutput
+    from tests.tasks.test_fuse import by_label, fake_config, graph
+
+    g, nodes = _hybrid_graph(depth_camera=True)
+    out = g.stage("fuse")
+    assert isinstance(out, FuseOutput) and out.cloud.name == "fuse.hybrid"
+    dg = by_label(
+        graph(fake_config("tasks.fusion.depth:plan_depth", defaults(fuse.DepthFuseConfig)))
+    )
+    # the MVS cloud and its metrics are fuse=depth's tasks: the same keys
+    assert out.mvs_cloud.key == dg["fuse.points"].key
+    assert nodes["dense.metrics[mvs_only]"].key == dg["dense.metrics"].key
+    hyb = out.cloud
+    assert hyb.inputs["mvs"] is out.mvs_cloud
+    assert [n.label for n in hyb.inputs["frames"]] == [f"dc_frame[{v}]" for v in "abcd"]
+    assert [n.label for n in hyb.inputs["images"]] == [f"image[{v}]" for v in "abcd"]
+    assert [n.label for n in hyb.inputs["depth_maps"]] == [f"depth_map[{v}]" for v in "abc"]
+    assert "stereo" not in hyb.inputs and "fuse.stereo_scale" not in nodes
+    assert set(hyb.params) == set(FH.HYBRID_READS)
+    assert out.metrics.inputs["mvs_metrics"].label == "dense.metrics[mvs_only]"
+    assert set(out.metrics.params) == set(FH.METRICS_READS)
+    # stereo beside the depth camera: scaled by the depth camera's scale
+    g, nodes = _hybrid_graph(depth_camera=True, stereo=True)
+    scale = nodes["fuse.stereo_scale"]
+    assert scale.inputs["scale"].label == "dc_scale"
+    assert [n.label for n in scale.inputs["stereo"]] == [f"stereo_depth[{v}]" for v in "bcd"]
+    assert nodes["fuse.hybrid"].inputs["stereo_scale"] is scale
+    # stereo alone: the scale from the MVS depth; no MVS-only metrics when not asked for
+    values = defaults(FH.HybridFuseConfig, compare_mvs=False)
+    g, nodes = _hybrid_graph(values, stereo=True)
+    assert "scale" not in nodes["fuse.stereo_scale"].inputs
+    assert "frames" not in nodes["fuse.hybrid"].inputs
+    assert "dense.metrics[mvs_only]" not in nodes
+    assert "mvs_metrics" not in g.stage("fuse").metrics.inputs
+
+
+def test_plan_hybrid_declares_every_value():
+    from tests.tasks.test_fuse import check_declared_values, fake_config
+
+    declared = check_declared_values(
+        FH.HybridFuseConfig,
+        lambda values: fake_config(
+            "tasks.fusion.hybrid:plan_hybrid", values, depth_camera=True, stereo=True
+        ),
+    )
+    assert all(declared.values()), declared
+    assert declared["use_depth_camera"] == {"fuse.hybrid", "fuse.stereo_scale"}
+    assert declared["compare_mvs"] == {"dense.metrics"}

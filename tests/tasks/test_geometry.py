@@ -1,11 +1,11 @@
-"""Pin the camera and pixel conventions of tasks/geometry.py."""
+"""Pin the camera and pixel conventions of tasks/core/geometry.py."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from tasks import geometry as geo
+from tasks.core import geometry as geo
 
 
 def test_principal_point_projects_to_image_centre_pixel():

@@ -1,4 +1,5 @@
-"""Tests of tasks.heldout: the renderer's conventions, PSNR / SSIM / coverage, the stage."""
+"""Tests of tasks.analysis.heldout: the renderer's conventions, PSNR / SSIM / coverage, the
+stage."""
 
 from __future__ import annotations
 
@@ -7,9 +8,19 @@ import logging
 import numpy as np
 import pytest
 
-from tasks import heldout as ho
-from tasks.artifacts import ImageArtifact, SparseModel, TexturedMesh, ViewSelection
-from tasks.geometry import intrinsics, look_at, project
+from pipeline.graph import GraphBuilder, PlanError
+from pipeline.taskdef import defaults
+from tasks.analysis import heldout as ho
+from tasks.core.artifacts import ImageArtifact, SparseModel, TexturedMesh, ViewSelection
+from tasks.core.geometry import intrinsics, look_at, project
+from tasks.core.outputs import (
+    EvaluateOutput,
+    IngestOutput,
+    SfmOutput,
+    TextureOutput,
+    ViewsOutput,
+)
+from tests.tasks.planning import stand_in
 
 W, H = 160, 120
 K = intrinsics(150.0, 150.0, 79.5, 59.5)
@@ -104,7 +115,7 @@ def test_unseen_faces_are_shown_in_empty_color_on_request():
 def test_leaving_faces_untextured_does_not_raise_the_mesh_psnr():
     """Textured-pixel PSNR rises when a face loses its texture; the mesh-pixel PSNR falls."""
     model = _model(["a"], FRONT)
-    one = {"supersample": 1}
+    one = defaults(ho.HeldoutConfig, supersample=1)
     full_tm = quad_mesh("vertex")
     part_tm = quad_mesh("vertex")  # face 1 seen by no view: its own vertex in empty_color
     part_tm.face_seen = np.array([True, False])
@@ -171,7 +182,7 @@ def test_evaluate_view_and_metrics():
     tm = quad_mesh()
     truth, covered, _ = ho.render_textured(tm, K, FRONT, W, H)
     model = _model(["a", "b"], FRONT)
-    one = {"supersample": 1}
+    one = defaults(ho.HeldoutConfig, supersample=1)
     good = ho.evaluate_view(tm, ImageArtifact(name="a", source="x", ok=True, rgb=truth), model, one)
     assert good.psnr_db == np.inf and good.coverage == pytest.approx(covered.mean())
     assert good.panel.shape == (H, 3 * W, 3)
@@ -190,34 +201,65 @@ def test_missing_held_out_image_is_reported_not_fatal(caplog):
     model = _model(["a"], FRONT)
     img = ImageArtifact(name="a", source="/photos/a.jpg", ok=False, problem="cannot decode")
     with caplog.at_level(logging.WARNING):
-        v = ho.evaluate_view(tm, img, model)
+        v = ho.evaluate_view(tm, img, model, defaults(ho.HeldoutConfig))
     assert "cannot decode" in v.problem and "view a" in caplog.text
     m = ho.heldout_metrics([v])
     assert m["heldout.views"] == 0 and m["heldout.views_skipped"] == 1
     assert "heldout.psnr" not in m
 
 
-def test_plan_refuses_a_run_without_held_out_views():
-    from pipeline.graph import GraphBuilder, PlanError
+_node = stand_in("test.node")
+
+
+def _graph(held_out, images=("a", "b")):
+    """A graph with the evaluate stage's upstream outputs given (a selection of views a, b
+    whose ``held_out`` is given), as the engine would hand them to the planner."""
 
     class G(GraphBuilder):
         def value(self, node):
             return ViewSelection(
-                names=["a", "b"], used=np.ones(2, bool), held_out=np.zeros(2, bool)
+                names=["a", "b"], used=~np.asarray(held_out), held_out=np.asarray(held_out)
             )
 
-    g = G(config={})
-    node = g.task(lambda params: None, name="x", version="1")
+    cfg = defaults(ho.HeldoutConfig)
+    g = G(config={"evaluate": {"impl": "tasks.analysis.heldout:plan_heldout", **cfg}})
+    g._current_stage = "evaluate"
+
+    def n(name):
+        return g.task(_node, params={"id": name}, view=name)
+
     g._outputs = {
-        "texture": {"textured": node},
-        "sfm": {"model": node},
-        "views": {"selection": node},
-        "ingest": {"images": []},
+        "texture": TextureOutput(textured=n("textured")),
+        "sfm": SfmOutput(features={}, matches=n("matches"), model=n("model"), metrics=n("sfm")),
+        "views": ViewsOutput(selection=n("selection")),
+        "ingest": IngestOutput(images={v: n(f"image {v}") for v in images}, meta=n("meta")),
     }
+    return g, cfg
+
+
+def test_plan_refuses_a_run_without_held_out_views():
+    g, cfg = _graph([False, False])
     with pytest.raises(PlanError, match="views.holdout"):
-        ho.plan_heldout({}, g)
+        ho.plan_heldout(cfg, g)
     with pytest.raises(PlanError, match="ssim_window"):
-        ho.plan_heldout({"ssim_window": 4}, g)
+        ho.plan_heldout({**cfg, "ssim_window": 4}, g)
+
+
+def test_plan_maps_one_task_per_held_out_view():
+    g, cfg = _graph([False, True], images=("a", "b"))
+    out = ho.plan_heldout(cfg, g)
+    assert isinstance(out, EvaluateOutput) and list(out.views) == ["b"]
+    node = out.views["b"]
+    assert node.label == "heldout.view[b]" and node.view == "b" and node.name == "heldout.view"
+    assert set(node.params) == set(ho.VIEW_KEYS) == set(cfg)  # the schema's values, no more
+    ingest, texture = g.stage("ingest"), g.stage("texture")
+    assert (
+        node.inputs["image"] is ingest.images["b"] and node.inputs["textured"] is texture.textured
+    )
+    assert out.metrics.inputs["views"] == [node] and out.metrics.params == {}
+    # a held-out view without an ingested image is left out with a warning, not an error
+    g, cfg = _graph([False, True], images=("a",))
+    assert ho.plan_heldout(cfg, g).views == {}
 
 
 # ------------------------------------------------------------------------------------------
@@ -230,8 +272,9 @@ def test_indoor_scene_with_true_geometry_four_held_out_views():
     """The built-in scene's own mesh and poses (no reconstruction error): 20 views texture it,
     the 4 held-out ones are rendered; the texture alone must reach 28 dB, 1.5 dB over vertex
     colours (with reconstructed meshes the geometry's errors dominate, see the e2e test)."""
-    from tasks import scene as S
-    from tasks import texture as tx
+    from tasks.datasets import indoor as S
+    from tasks.surface import texture as tx
+    from tasks.surface.meshops import split_long_faces
 
     params = S.resolve_params({"width": 320, "height": 240})
     scene = S.build_indoor_scene(params)
@@ -242,10 +285,13 @@ def test_indoor_scene_with_true_geometry_four_held_out_views():
         for i, r in enumerate(renders)
         if i not in held
     ]
-    V, F = tx.split_long_faces(scene.gt_vertices, scene.gt_faces, 150_000)
+    V, F = split_long_faces(scene.gt_vertices, scene.gt_faces, 150_000)
     out = {}
-    for mode, fn in (("mrf", tx.texture_mrf), ("vertex", tx.texture_vertex)):
-        tm = fn(V, F, views, {})
+    for mode, fn, schema in (
+        ("mrf", tx.texture_mrf, tx.MrfTextureConfig),
+        ("vertex", tx.texture_vertex, tx.VertexTextureConfig),
+    ):
+        tm = fn(V, F, views, defaults(schema))
         scores = []
         for i in sorted(held):
             r = renders[i]

@@ -1,13 +1,45 @@
-"""Tests of tasks.mesh: Poisson, trimming, Delaunay, ball pivoting, cleaning, errors; e2e (slow)."""
+"""Tests of the mesh stage (tasks.surface.mesh and its modules): Poisson, trimming, Delaunay,
+ball pivoting, cleaning, errors, declared values; e2e (slow)."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
 
-from tasks import mesh as M
-from tasks.artifacts import DepthMap, InputError, PointCloud, SparseModel, TriangleMesh
-from tasks.geometry import camera_center, intrinsics, look_at
+from pipeline.graph import GraphBuilder, PlanError
+from pipeline.taskdef import defaults, taskdef
+from tasks.core.artifacts import DepthMap, InputError, PointCloud, SparseModel, TriangleMesh
+from tasks.core.geometry import camera_center, intrinsics, look_at
+from tasks.core.mesh_topology import topology
+from tasks.core.outputs import (
+    DensifyOutput,
+    DepthCameraOutput,
+    FuseOutput,
+    IngestOutput,
+    MeshOutput,
+    SfmOutput,
+    ViewsOutput,
+)
+from tasks.surface import clean, delaunay, exports, meshops, normals, pictures, quality
+from tasks.surface import mesh as M
+from tasks.surface.bpa import bpa_mesh
+from tasks.surface.poisson import poisson_mesh
+from tests.tasks.planning import stand_in
+
+
+def poisson_p(**overrides) -> dict:
+    return defaults(M.PoissonMeshConfig, **overrides)
+
+
+def delaunay_p(**overrides) -> dict:
+    return defaults(M.DelaunayMeshConfig, **overrides)
+
+
+def bpa_p(**overrides) -> dict:
+    return defaults(M.BpaMeshConfig, **overrides)
+
 
 CAMS = np.array([[3, 0, 0], [-3, 0, 0], [0, 3, 0], [0, -3, 0], [0, 0, 3], [0, 0, -3]], np.float64)
 
@@ -65,12 +97,12 @@ def camera_model() -> SparseModel:
 def test_poisson_of_a_sphere_is_watertight_with_its_area_and_volume():
     r = 0.5
     cloud = sphere_cloud(radius=r)
-    mesh = M.poisson_mesh(cloud, {"depth": 7}, camera_model())
+    mesh = poisson_mesh(cloud, poisson_p(depth=7), camera_model())
     assert isinstance(mesh, TriangleMesh) and mesh.method == "poisson" and mesh.units == "m"
-    topo = M.topology(mesh.faces, len(mesh.vertices))
+    topo = topology(mesh.faces, len(mesh.vertices))
     assert topo["watertight"] and topo["components"] == 1
-    area = M.surface_area(mesh.vertices, mesh.faces)
-    volume = M.signed_volume(mesh.vertices, mesh.faces)  # > 0: faces wound outwards
+    area = meshops.surface_area(mesh.vertices, mesh.faces)
+    volume = meshops.signed_volume(mesh.vertices, mesh.faces)  # > 0: faces wound outwards
     assert abs(area / (4 * np.pi * r * r) - 1) < 0.02
     assert abs(volume / (4 / 3 * np.pi * r**3) - 1) < 0.02
     radii = np.linalg.norm(mesh.vertices, axis=1)
@@ -80,13 +112,14 @@ def test_poisson_of_a_sphere_is_watertight_with_its_area_and_volume():
     right = mesh.vertices[:, 0] > 0.3
     assert mesh.vertex_colors[right, 0].mean() > mesh.vertex_colors[~right, 0].mean() + 40
     assert mesh.vertex_colors.dtype == np.uint8 and mesh.faces.dtype == np.int32
-    assert M.mesh_seconds(mesh) > 0
+    # a cached result holds no wall-clock time (the same input gives the same stored mesh)
+    assert not any("built in" in n for n in mesh.notes)
 
 
 def test_orientation_by_visibility_makes_normals_face_the_cameras():
     cloud = sphere_cloud(3000)
     centres = CAMS
-    N, flipped = M.orient_normals(
+    N, flipped = normals.orient_normals(
         cloud.points_xyz, cloud.normals, centres, cloud.vis_offsets, cloud.vis_views
     )
     assert 1000 < flipped < 2000  # about half had the wrong sign
@@ -94,7 +127,7 @@ def test_orientation_by_visibility_makes_normals_face_the_cameras():
     # without visibility lists: the cameras the points project into
     model = camera_model()
     cams = [(model.K[i], model.cam_from_world[i], 320, 240) for i in range(len(CAMS))]
-    N2, _ = M.orient_normals(cloud.points_xyz, cloud.normals, cameras=cams)
+    N2, _ = normals.orient_normals(cloud.points_xyz, cloud.normals, cameras=cams)
     assert np.mean(np.einsum("ij,ij->i", N2, cloud.points_xyz) > 0) > 0.99
 
 
@@ -102,24 +135,24 @@ def test_trimming_removes_surface_far_from_a_half_sphere():
     r = 0.5
     cloud = sphere_cloud(16000, r, keep=lambda P: P[:, 2] > 0)
     model = camera_model()
-    untrimmed = M.poisson_mesh(
+    untrimmed = poisson_mesh(
         cloud,
-        {"depth": 7, "max_dist_spacing": 0, "density_quantile": 0, "close_holes_max_edges": 0},
+        poisson_p(depth=7, max_dist_spacing=0, density_quantile=0, close_holes_max_edges=0),
         model,
     )
     # Poisson closes the open half sphere with invented surface below z = 0
     assert (untrimmed.vertices[:, 2] < -0.1).sum() > 100
-    by_distance = M.poisson_mesh(
-        cloud, {"depth": 7, "max_dist_spacing": 3, "close_holes_max_edges": 0}, model
+    by_distance = poisson_mesh(
+        cloud, poisson_p(depth=7, max_dist_spacing=3, close_holes_max_edges=0), model
     )
-    spacing = M.median_spacing(cloud.points_xyz)
+    spacing = meshops.median_spacing(cloud.points_xyz)
     assert by_distance.vertices[:, 2].min() > -3 * spacing  # nothing beyond the trim distance
-    assert M.topology(by_distance.faces)["boundary_edges"] > 0  # open where the data ends
-    area = M.surface_area(by_distance.vertices, by_distance.faces)
+    assert topology(by_distance.faces)["boundary_edges"] > 0  # open where the data ends
+    area = meshops.surface_area(by_distance.vertices, by_distance.faces)
     assert abs(area / (2 * np.pi * r * r) - 1) < 0.08
-    by_density = M.poisson_mesh(
+    by_density = poisson_mesh(
         cloud,
-        {"depth": 7, "max_dist_spacing": 0, "density_quantile": 0.3, "close_holes_max_edges": 0},
+        poisson_p(depth=7, max_dist_spacing=0, density_quantile=0.3, close_holes_max_edges=0),
         model,
     )
     assert (by_density.vertices[:, 2] < -0.1).sum() < 0.2 * (untrimmed.vertices[:, 2] < -0.1).sum()
@@ -129,7 +162,7 @@ def test_roi_crop_keeps_the_mesh_inside_the_region_of_interest():
     cloud = sphere_cloud(8000)
     identity = np.hstack([np.eye(3), np.zeros((3, 1))])
     roi = (identity, np.array([-1, -1, -1.0]), np.array([1, 1, 0.2]))
-    mesh = M.poisson_mesh(cloud, {"depth": 6, "roi_margin": 0.0}, camera_model(), roi)
+    mesh = poisson_mesh(cloud, poisson_p(depth=6, roi_margin=0.0), camera_model(), roi)
     assert mesh.vertices[:, 2].max() <= 0.2 + 1e-9
     assert mesh.vertices[:, 2].min() < -0.45
 
@@ -137,9 +170,9 @@ def test_roi_crop_keeps_the_mesh_inside_the_region_of_interest():
 def test_missing_normals_are_estimated_and_oriented():
     cloud = sphere_cloud(8000)
     cloud.normals = np.zeros((0, 3), np.float32)
-    mesh = M.poisson_mesh(cloud, {"depth": 6}, camera_model())
+    mesh = poisson_mesh(cloud, poisson_p(depth=6), camera_model())
     assert any("normals estimated" in n for n in mesh.notes)
-    assert M.signed_volume(mesh.vertices, mesh.faces) > 0.9 * 4 / 3 * np.pi * 0.5**3
+    assert meshops.signed_volume(mesh.vertices, mesh.faces) > 0.9 * 4 / 3 * np.pi * 0.5**3
 
 
 # ------------------------------------------------------------------------------ Delaunay
@@ -174,12 +207,12 @@ def test_delaunay_of_two_depth_maps_of_a_plane_reproduces_the_plane_once():
     half = 0.25  # both views see all of this square
     roi = (np.hstack([np.eye(3), np.zeros((3, 1))]), np.array([-half, -half, -1.0]))
     roi = (*roi, np.array([half, half, 1.0]))
-    mesh = M.delaunay_mesh(maps, colours, {"stride_px": 2, "roi_margin": 0.0}, roi)
+    mesh = delaunay.delaunay_mesh(maps, colours, delaunay_p(stride_px=2, roi_margin=0.0), roi)
     assert mesh.method == "delaunay" and len(mesh.faces) > 500
     assert np.abs(mesh.vertices[:, 2]).max() < 1e-6  # on the plane
-    n = M.face_normals(mesh.vertices, mesh.faces)
+    n = meshops.face_normals(mesh.vertices, mesh.faces)
     assert np.all(n[:, 2] > 0)  # wound towards the cameras (above the plane)
-    area = M.surface_area(mesh.vertices, mesh.faces)
+    area = meshops.surface_area(mesh.vertices, mesh.faces)
     # one layer, not two: the overlap is owned by one view (gaps at the crop and seam only)
     assert 0.85 * (2 * half) ** 2 < area < 1.02 * (2 * half) ** 2
     # both views contribute, and their colours come from their images
@@ -192,7 +225,7 @@ def test_delaunay_drops_triangles_across_depth_discontinuities():
     depth = dm.depth_z_m.copy()
     depth[:, W // 2 :] *= 0.7  # a step: the right half is nearer
     dm.depth_z_m = depth
-    tv = M.view_triangles(dm, {**M.DELAUNAY_PARAMS, "stride_px": 2})
+    tv = delaunay.view_triangles(dm, delaunay_p(stride_px=2))
     z = (tv["vertices"] @ pose[:, :3].T + pose[:, 3])[:, 2]
     zt = z[tv["faces"]]
     assert len(tv["faces"]) > 1000
@@ -203,9 +236,9 @@ def test_delaunay_without_depth_is_a_clear_error():
     dm = plane_map(look_at([0.0, 0.0, 1.0], [0, 0, 0], up=(0, 1, 0)), "v0")
     dm.depth_z_m = np.full((H, W), np.nan, np.float32)
     with pytest.raises(InputError, match="empty"):
-        M.delaunay_mesh([dm])
+        delaunay.delaunay_mesh([dm], (), delaunay_p())
     with pytest.raises(InputError, match="no depth maps"):
-        M.delaunay_mesh([])
+        delaunay.delaunay_mesh([], (), delaunay_p())
 
 
 # ------------------------------------------------------------------------------ BPA
@@ -214,19 +247,19 @@ def test_delaunay_without_depth_is_a_clear_error():
 def test_ball_pivoting_meshes_a_sphere_outwards():
     r = 0.5
     cloud = sphere_cloud(6000, r)
-    mesh = M.bpa_mesh(cloud, {"radii": [1.5, 3.0]}, camera_model())
+    mesh = bpa_mesh(cloud, bpa_p(radii=[1.5, 3.0]), camera_model())
     assert mesh.method == "bpa" and len(mesh.faces) > 0.8 * 2 * 6000
     assert np.abs(np.linalg.norm(mesh.vertices, axis=1) - r).max() < 1e-3  # input points
-    area = M.surface_area(mesh.vertices, mesh.faces)
+    area = meshops.surface_area(mesh.vertices, mesh.faces)
     assert 0.9 < area / (4 * np.pi * r * r) < 1.01
-    assert M.signed_volume(mesh.vertices, mesh.faces) > 0.85 * 4 / 3 * np.pi * r**3
+    assert meshops.signed_volume(mesh.vertices, mesh.faces) > 0.85 * 4 / 3 * np.pi * r**3
 
 
 # ------------------------------------------------------------------------------ cleaning
 
 
 def _sphere_mesh(radius=1.0, resolution=30, centre=(0, 0, 0)):
-    from tasks._o3d import import_open3d
+    from tasks.core.o3d import import_open3d
 
     o3d = import_open3d()
     s = o3d.geometry.TriangleMesh.create_sphere(radius, resolution)
@@ -242,24 +275,24 @@ def test_cleaning_removes_a_floating_component_and_a_duplicate_face():
     F2 = np.vstack([F, Fs, F[:1]])
     C2 = np.full((len(V2), 3), 200, np.uint8)
     params = {k: M.CLEAN_PARAMS[k] for k in M.CLEAN_KEYS}
-    Vc, Fc, Cc, notes = M.clean_mesh(V2, F2, C2, params)
+    Vc, Fc, Cc, notes = clean.clean_mesh(V2, F2, C2, params)
     assert len(Fc) == len(F) and len(Vc) == len(V)
     assert np.linalg.norm(Vc, axis=1).max() < 1.0 + 1e-9
     assert Cc is not None and Cc.shape == (len(Vc), 3) and np.all(Cc == 200)
     assert any("duplicate faces" in n for n in notes) and any("components" in n for n in notes)
-    assert M.topology(Fc, len(Vc))["watertight"]
+    assert topology(Fc, len(Vc))["watertight"]
 
 
 def test_cleaning_closes_small_holes_and_decimates_to_a_budget():
     V, F = _sphere_mesh()
     F_holed = F[3:]  # a small hole at the pole
     params = {**{k: M.CLEAN_PARAMS[k] for k in M.CLEAN_KEYS}, "target_faces": 400}
-    assert M.topology(F_holed)["boundary_edges"] > 0
-    Vc, Fc, _, _ = M.clean_mesh(V, F_holed, None, params)
+    assert topology(F_holed)["boundary_edges"] > 0
+    Vc, Fc, _, _ = clean.clean_mesh(V, F_holed, None, params)
     assert len(Fc) <= 400
-    Fo, _ = M.orient_outwards(Vc, Fc)
-    assert M.topology(Fo, len(Vc))["watertight"]
-    assert M.signed_volume(Vc, Fo) > 0.9 * 4 / 3 * np.pi
+    Fo, _ = clean.orient_outwards(Vc, Fc)
+    assert topology(Fo, len(Vc))["watertight"]
+    assert meshops.signed_volume(Vc, Fo) > 0.9 * 4 / 3 * np.pi
 
 
 def test_coherent_orientation_repairs_random_flips():
@@ -268,12 +301,12 @@ def test_coherent_orientation_repairs_random_flips():
     rng = np.random.default_rng(0)
     flip = rng.random(len(F)) < 0.4
     F2[flip] = F2[flip][:, [0, 2, 1]]
-    assert M.topology(F2)["inconsistent_edges"] > 100
+    assert topology(F2)["inconsistent_edges"] > 100
     F3[:] = F[:, [0, 2, 1]]  # all inward
     for bad in (F2, F3):
-        Fo, _ = M.orient_outwards(V, bad)
-        assert M.topology(Fo)["watertight"] and M.signed_volume(V, Fo) > 0
-        assert not M.inconsistent_faces(Fo, len(V)).any()
+        Fo, _ = clean.orient_outwards(V, bad)
+        assert topology(Fo)["watertight"] and meshops.signed_volume(V, Fo) > 0
+        assert not clean.inconsistent_faces(Fo, len(V)).any()
     # a Moebius strip: no winding is consistent everywhere; the faces at the clash are found
     n = 12
     t = np.linspace(0, 2 * np.pi, n, endpoint=False)
@@ -292,13 +325,13 @@ def test_coherent_orientation_repairs_random_flips():
         a0, a1 = 2 * k, 2 * k + 1
         b0, b1 = (2 * (k + 1), 2 * (k + 1) + 1) if k < n - 1 else (1, 0)  # the half twist
         Fm += [[a0, b0, a1], [a1, b0, b1]]
-    Fo, _ = M.orient_coherently(np.array(Fm), len(Vm))
-    assert M.topology(Fo, len(Vm))["inconsistent_edges"] >= 1  # non-orientable
-    assert 1 <= M.inconsistent_faces(Fo, len(Vm)).sum() <= 4
+    Fo, _ = clean.orient_coherently(np.array(Fm), len(Vm))
+    assert topology(Fo, len(Vm))["inconsistent_edges"] >= 1  # non-orientable
+    assert 1 <= clean.inconsistent_faces(Fo, len(Vm)).sum() <= 4
 
 
 def test_pymeshlab_check_passes_here_and_fails_clearly_without_opengl(monkeypatch):
-    assert M.check_pymeshlab() is not None
+    assert clean.check_pymeshlab() is not None
     import ctypes
 
     real = ctypes.CDLL
@@ -310,7 +343,7 @@ def test_pymeshlab_check_passes_here_and_fails_clearly_without_opengl(monkeypatc
 
     monkeypatch.setattr(ctypes, "CDLL", fake)
     with pytest.raises(InputError, match="libopengl0"):
-        M.check_pymeshlab()
+        clean.check_pymeshlab()
 
 
 # ------------------------------------------------------------------------------ errors
@@ -318,24 +351,24 @@ def test_pymeshlab_check_passes_here_and_fails_clearly_without_opengl(monkeypatc
 
 def test_empty_cloud_is_a_clear_error():
     empty = PointCloud()
-    for fn in (M.poisson_mesh, M.bpa_mesh):
+    for fn, p in ((poisson_mesh, poisson_p()), (bpa_mesh, bpa_p())):
         with pytest.raises(InputError, match="empty"):
-            fn(empty)
+            fn(empty, p)
     few = PointCloud(points_xyz=np.zeros((5, 3), np.float32))
     with pytest.raises(InputError, match="at least"):
-        M.poisson_mesh(few)
+        poisson_mesh(few, poisson_p())
 
 
 def test_unknown_and_bad_params_are_clear_errors():
     cloud = sphere_cloud(2000)
-    with pytest.raises(ValueError, match="unknown"):
-        M.poisson_mesh(cloud, {"depht": 8})
+    with pytest.raises(KeyError, match="depht"):  # the schema knows its values
+        poisson_p(depht=8)
     with pytest.raises(InputError, match="mesh.depth"):
-        M.poisson_mesh(cloud, {"depth": 30})
+        poisson_mesh(cloud, poisson_p(depth=30))
     with pytest.raises(InputError, match="orient_normals"):
-        M.poisson_mesh(cloud, {"orient_normals": "sideways"})
+        poisson_mesh(cloud, poisson_p(orient_normals="sideways"))
     with pytest.raises(InputError, match="trim_spacing"):
-        M.poisson_mesh(cloud, {"trim_spacing": "nearest"})
+        poisson_mesh(cloud, poisson_p(trim_spacing="nearest"))
 
 
 def test_local_spacing_follows_the_density_and_local_trimming_keeps_sparse_parts():
@@ -344,7 +377,7 @@ def test_local_spacing_follows_the_density_and_local_trimming_keeps_sparse_parts
     coarse = np.stack(np.meshgrid(np.arange(0.002, 0.2, 0.004), np.arange(0, 0.1, 0.004)), -1)
     xy = np.concatenate([fine.reshape(-1, 2), coarse.reshape(-1, 2)])
     P = np.hstack([xy, np.zeros((len(xy), 1))])
-    s = M.local_spacing(P, 8)
+    s = meshops.local_spacing(P, 8)
     inner = np.abs(P[:, 0]) > 0.02
     assert np.allclose(s[inner & (P[:, 0] < 0)], 0.001, rtol=0.05)
     assert np.allclose(s[inner & (P[:, 0] > 0)], 0.004, rtol=0.05)
@@ -354,7 +387,7 @@ def test_local_spacing_follows_the_density_and_local_trimming_keeps_sparse_parts
     from scipy.spatial import cKDTree
 
     d, i = cKDTree(P).query(V)
-    g = M.median_spacing(P)
+    g = meshops.median_spacing(P)
     assert g == pytest.approx(0.001, rel=0.05)
     unit = np.maximum(g, s[i])
     assert (d > 3 * g).all() and d[0] < 3 * unit[0] and d[1] > 3 * unit[1]
@@ -365,11 +398,11 @@ def test_local_spacing_follows_the_density_and_local_trimming_keeps_sparse_parts
 
 def test_metrics_of_a_closed_mesh_without_ground_truth():
     V, F = _sphere_mesh(0.5, 20)
-    mesh = TriangleMesh(vertices=V, faces=F.astype(np.int32), units="m", notes=["built in 1.5 s"])
-    m = M.mesh_metrics(mesh)
+    mesh = TriangleMesh(vertices=V, faces=F.astype(np.int32), units="m")
+    m = quality.mesh_metrics(mesh)
     assert m["mesh.faces"] == len(F) and m["mesh.vertices"] == len(V)
     assert m["mesh.watertight"] == 1 and m["mesh.components"] == 1
-    assert m["mesh.seconds"] == 1.5
+    assert "mesh.seconds" not in m  # times are the run's (run.json), not the cached metrics'
     assert abs(m["mesh.area_m2"] / (4 * np.pi * 0.25) - 1) < 0.02
 
 
@@ -378,7 +411,7 @@ def test_render_shows_the_mesh_with_its_colours():
     C = np.tile(np.array([[200, 50, 50]], np.uint8), (len(V), 1))
     pose = look_at([0, -3, 0], [0, 0, 0])
     Kr = intrinsics(200.0, 200.0, 79.5, 59.5)
-    img = M.render_mesh(V, F, C, Kr, pose, 160, 120)
+    img = pictures.render_mesh(V, F, C, Kr, pose, 160, 120)
     assert img.shape == (120, 160, 3)
     centre = img[60, 80].astype(int)
     assert centre[0] > 150 and centre[1] < 60  # lit red at the centre (facing the light)
@@ -387,18 +420,18 @@ def test_render_shows_the_mesh_with_its_colours():
 
 
 def test_mesh_ply_round_trip(tmp_path):
-    from tasks._o3d import import_open3d
+    from tasks.core.o3d import import_open3d
 
     V, F = _sphere_mesh(0.5, 10)
     mesh = TriangleMesh(
         vertices=V,
         faces=F.astype(np.int32),
-        vertex_normals=M.vertex_normals(V, F),
+        vertex_normals=meshops.vertex_normals(V, F),
         vertex_colors=np.full((len(V), 3), 7, np.uint8),
         units="m",
         method="poisson",
     )
-    out = M.export_mesh(mesh, tmp_path)
+    out = exports.export_mesh(mesh, tmp_path)
     assert out == {"mesh": "mesh.ply"}
     o3d = import_open3d()
     back = o3d.io.read_triangle_mesh(str(tmp_path / "mesh.ply"))
@@ -407,4 +440,93 @@ def test_mesh_ply_round_trip(tmp_path):
     assert np.allclose(np.asarray(back.vertex_colors), 7 / 255)
 
 
+def test_every_value_is_read_by_a_task_of_its_option():
+    """Each option's schema values are exactly what its tasks declare (none is inert)."""
+    tasks = (M.metrics_task, M.views_task)
+    for schema, build in (
+        (M.PoissonMeshConfig, M.poisson_task),
+        (M.DelaunayMeshConfig, M.delaunay_task),
+        (M.BpaMeshConfig, M.bpa_task),
+    ):
+        values = {f.name for f in dataclasses.fields(schema)} - {"impl"}
+        reads = set().union(*(taskdef(t).reads for t in (build, *tasks)))
+        assert reads == values and schema.__inert__ == ()
+    assert taskdef(M.poisson_task).name == "mesh.poisson" and taskdef(M.metrics_task).version == "2"
+
+
 # End to end on the built-in scene: tests/test_e2e_full.py
+
+
+# ------------------------------------------------------------------------------ planners
+
+
+_node = stand_in("test.node")
+
+
+def _graph(cfg: dict, configured=()):
+    """A graph planning the mesh stage with ``cfg``, the stages ``configured`` named in its
+    config (their outputs are set by the test) and a node maker for upstream results."""
+    config = {
+        "mesh": {"impl": "x:y", **cfg},
+        **{s: {"impl": f"tasks.{s}:plan"} for s in configured},
+    }
+    g = GraphBuilder(config=config)
+    g._current_stage = "mesh"
+    return g, lambda name: g.task(_node, params={"id": name}, view=name)
+
+
+def _upstream(n) -> dict:
+    return {
+        "sfm": SfmOutput(features={}, matches=n("matches"), model=n("model"), metrics=n("sfm")),
+        "views": ViewsOutput(selection=n("selection")),
+        "ingest": IngestOutput(images={v: n(f"image {v}") for v in "abc"}, meta=n("meta")),
+    }
+
+
+def test_poisson_plan_meshes_the_fused_cloud_with_its_declared_values():
+    cfg = poisson_p()
+    g, n = _graph(cfg, configured=("fuse", "sfm", "views"))
+    g._outputs = {**_upstream(n), "fuse": FuseOutput(cloud=n("cloud"))}
+    out = M.plan_poisson(cfg, g)
+    assert isinstance(out, MeshOutput) and out.mesh.name == "mesh.poisson"
+    assert out.mesh.inputs == {
+        "cloud": g.stage("fuse").cloud,
+        "model": g.stage("sfm").model,
+        "selection": g.stage("views").selection,
+    }
+    assert set(out.mesh.params) == set(M.POISSON_KEYS)  # config values only, no planner copy
+    assert set(out.metrics.params) == set(M.EVAL_KEYS)
+    assert out.metrics.inputs["meta"] is g.stage("ingest").meta
+    assert set(out.views.params) == set(M.RENDER_KEYS)
+    # without pictures no mesh.views task; a fuse stage without a cloud is a clear plan error
+    g, n = _graph({**cfg, "render_views": 0}, configured=("fuse", "sfm", "views"))
+    g._outputs = {**_upstream(n), "fuse": FuseOutput(cloud=n("cloud"))}
+    assert M.plan_poisson({**cfg, "render_views": 0}, g).views is None
+    g._outputs["fuse"] = FuseOutput(surface=n("surface"))
+    with pytest.raises(PlanError, match="makes none"):
+        M.plan_bpa(bpa_p(), g)
+
+
+def test_delaunay_plan_takes_the_depth_maps_by_view_and_their_images():
+    cfg = delaunay_p()
+    g, n = _graph(cfg, configured=("densify", "sfm"))
+    maps = {"a": n("depth a"), "c": n("depth c")}
+    g._outputs = {**_upstream(n), "densify": DensifyOutput(selection=n("sel"), depth_maps=maps)}
+    out = M.plan_delaunay(cfg, g)
+    mesh = out.mesh
+    assert mesh.inputs["depth_maps"] == [maps["a"], maps["c"]]
+    images = g.stage("ingest").images
+    assert mesh.inputs["images"] == [images["a"], images["c"]]
+    assert mesh.inputs["selection"] is g.stage("densify").selection  # no views stage
+    assert set(mesh.params) == set(M.DELAUNAY_KEYS)
+    # the depth-camera frames, by source
+    cfg = delaunay_p(source="depth_camera")
+    g, n = _graph(cfg, configured=("depth_camera", "sfm"))
+    frames = {"b": n("frame b")}
+    dc = DepthCameraOutput(
+        filtered={}, registrations={}, scale=n("scale"), frames=frames, metric=False
+    )
+    g._outputs = {**_upstream(n), "depth_camera": dc}
+    assert M.plan_delaunay(cfg, g).mesh.inputs["depth_maps"] == [frames["b"]]
+    with pytest.raises(PlanError, match="mesh.source"):
+        M.plan_delaunay(delaunay_p(source="lidar"), g)

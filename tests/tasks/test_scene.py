@@ -10,21 +10,27 @@ import cv2
 import numpy as np
 import pytest
 
-from tasks import geometry as g
-from tasks import scene as S
-from tasks._o3d import import_open3d
+from pipeline.graph import GraphBuilder
+from pipeline.taskdef import Params
+from tasks.core import geometry as g
+from tasks.core.o3d import import_open3d
+from tasks.datasets import indoor as S
+from tasks.datasets import render as R
 
-SMALL = {"n_views": 2, "width": 160, "height": 120, "fx": 131.25, "fy": 131.25, "texture_size": 64}
+SMALL = S.resolve_params(
+    {"n_views": 2, "width": 160, "height": 120, "fx": 131.25, "fy": 131.25, "texture_size": 64}
+)
+PARAMS = S.resolve_params()  # the defaults, as a run passes them
 
 
 @pytest.fixture(scope="module")
 def scene():
-    return S.build_indoor_scene({"n_views": 3})
+    return S.build_indoor_scene(S.resolve_params({"n_views": 3}))
 
 
 @pytest.fixture(scope="module")
 def view0(scene):
-    return S.render_view(scene, 0, {})
+    return S.render_view(scene, 0, PARAMS)
 
 
 @pytest.fixture(scope="module")
@@ -272,13 +278,13 @@ def test_determinism_and_seed():
     b = S.build_indoor_scene(SMALL)
     c = S.build_indoor_scene({**SMALL, "seed": 1})
     np.testing.assert_array_equal(a.textures, b.textures)
-    va, vb, vc = (S.render_view(s, 1, {}) for s in (a, b, c))
+    va, vb, vc = (S.render_view(s, 1, PARAMS) for s in (a, b, c))
     for f in ("rgb", "rgb_right", "depth_z_m", "depth_camera_mm", "object_id"):
         np.testing.assert_array_equal(getattr(va, f), getattr(vb, f))
     np.testing.assert_array_equal(va.depth_z_m, vc.depth_z_m)  # same geometry
     assert (va.depth_camera_mm != vc.depth_camera_mm).mean() > 0.3  # different noise
     assert not np.array_equal(va.rgb, vc.rgb)  # different texture noise
-    v0 = S.render_view(a, 0, {})
+    v0 = S.render_view(a, 0, PARAMS)
     assert (v0.depth_camera_mm != va.depth_camera_mm).any()  # per-view noise
 
 
@@ -289,7 +295,53 @@ def test_bad_params():
         S.resolve_params({"texture_size": 100})
     small = S.build_indoor_scene(SMALL)
     with pytest.raises(ValueError, match="index=2"):
-        S.render_view(small, 2, {})
+        S.render_view(small, 2, PARAMS)
+    with pytest.raises(ValueError, match="supersample=0"):
+        S.render_view(small, 0, {**PARAMS, "supersample": 0})
+    # nothing is filled in: a value missing from the params is an error, not its default
+    with pytest.raises(KeyError, match="lod_bias"):
+        S.render_view(small, 0, {k: v for k, v in PARAMS.items() if k != "lod_bias"})
+    with pytest.raises(KeyError, match="n_views"):
+        S.build_indoor_scene({k: v for k, v in SMALL.items() if k != "n_views"})
+
+
+def test_build_and_render_keys_split_the_values():
+    assert list(S.BUILD_KEYS) + list(R.RENDER_KEYS) == list(S.DEFAULT_PARAMS)
+    assert R.RENDER_KEYS == S.RENDER_KEYS
+
+
+def test_plan_declares_one_scene_and_one_render_per_view():
+    def plan(**dataset):
+        cfg = {"dataset": {"impl": "tasks.datasets.indoor:plan_indoor", **PARAMS, **dataset}}
+        g = GraphBuilder(config=cfg)
+        return g, g.stage("dataset")
+
+    g, out = plan(n_views=3)
+    assert out.ground_truth and list(out.views) == ["view_000", "view_001", "view_002"]
+    assert all(v.render is out.renders[n] and v.path is None for n, v in out.views.items())
+    assert [n.label for n in out.renders.values()] == [
+        f"dataset.render[view_00{i}]" for i in range(3)
+    ]
+    assert [n.view for n in out.renders.values()] == list(out.views)
+    assert set(out.meta.reads) == {f"dataset.{k}" for k in S.BUILD_KEYS}
+    assert out.renders["view_001"].params["index"] == 1
+    # a render value re-renders the views, the scene stays; a build value changes both
+    _, shadows = plan(n_views=3, shadows=False)
+    assert shadows.meta.key == out.meta.key
+    assert all(shadows.renders[n].key != out.renders[n].key for n in out.views)
+    # the tasks, run as the engine does (only their declared values), give the plain functions'
+    # results
+    _, small = plan(**{k: SMALL[k] for k in S.BUILD_KEYS})
+    built = small.meta.fn(Params(small.meta.params, "dataset.scene"))
+    node = small.renders["view_001"]
+    rendered = node.fn(Params(node.params, node.label), scene=built)
+    np.testing.assert_array_equal(rendered.rgb, S.render_view(built, 1, PARAMS).rgb)
+    np.testing.assert_array_equal(built.textures, S.build_indoor_scene(SMALL).textures)
+    _, seed = plan(n_views=3, seed=5)
+    assert (
+        seed.meta.key != out.meta.key
+        and seed.renders["view_000"].key != out.renders["view_000"].key
+    )
 
 
 # ----------------------------------------------------------------------------- texture

@@ -1,4 +1,4 @@
-"""Tests of tasks.sfm: readers, writers, metrics, and SfM on ../shared/data.
+"""Tests of tasks.sparse.sfm: readers, writers, metrics, and SfM on ../shared/data.
 
 Fast by default; the real-data runs are marked ``slow`` (and ``data``) and print their
 numbers (run with ``-s`` to see them).
@@ -15,9 +15,27 @@ import numpy as np
 import pycolmap
 import pytest
 
-from tasks import sfm
-from tasks.artifacts import DatasetMeta, ImageArtifact, InputError, SparseModel
-from tasks.geometry import camera_center, compose, intrinsics, look_at, project
+from pipeline.graph import GraphBuilder
+from pipeline.taskdef import Params, defaults
+from tasks.core.artifacts import (
+    DatasetMeta,
+    ImageArtifact,
+    InputError,
+    SparseModel,
+)
+from tasks.core.geometry import camera_center, compose, intrinsics, look_at, project
+from tasks.io import colmap_text as ct
+from tasks.io.ply import read_ply
+from tasks.sparse import sfm
+
+SFM = defaults(sfm.ColmapSfmConfig)  # every sfm value, as a run passes them
+
+
+def only(keys, **overrides) -> Params:
+    """The params of one task: exactly the values it declares (reading another one fails)."""
+    values = {**SFM, **overrides}
+    return Params({k: values[k] for k in keys}, "test")
+
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 TEMPLE = DATA / "temple_ring"
@@ -40,7 +58,7 @@ def load_image(path: Path) -> ImageArtifact:
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     assert bgr is not None, path
     return ImageArtifact(
-        name=path.stem, source=str(path), ok=True, rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        name=path.stem, source="file", ok=True, rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     )
 
 
@@ -69,7 +87,7 @@ def meta_for(names, size, K=None, poses=None, fixed=False, metric=False, extent=
 
 
 def temple_meta(names, *, with_k=True, fixed=True):
-    par = sfm.read_middlebury_par(TEMPLE / "templeR_par.txt")
+    par = ct.read_middlebury_par(TEMPLE / "templeR_par.txt")
     K = np.stack([par[n][0] for n in names]) if with_k else None
     poses = np.stack([par[n][1] for n in names])
     return meta_for(names, (640, 480), K=K, poses=poses, fixed=fixed and with_k, metric=True)
@@ -91,7 +109,7 @@ def test_read_middlebury_par(tmp_path):
     row = " ".join(f"{v:.17g}" for v in [*K.ravel(), *R.ravel(), *t])
     path = tmp_path / "x_par.txt"
     path.write_text(f"2\nimg0001.png {row}\nimg0002.png {row}\n")
-    cams = sfm.read_middlebury_par(path)
+    cams = ct.read_middlebury_par(path)
     assert sorted(cams) == ["img0001", "img0002"]
     K1, pose1 = cams["img0001"]
     np.testing.assert_allclose(K1, K)
@@ -99,58 +117,47 @@ def test_read_middlebury_par(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "text, problem",
+    "file, text, problem",
     [
-        ("2\nimg.png 1 2 3\n", "22 fields"),
-        ("1\nimg.png " + " ".join(["1"] * 20) + " x\n", "not a number"),
-        ("3\nimg.png 1 0 0 0 1 0 0 0 1 1 0 0 0 1 0 0 0 1 0 0 0\n", "header says 3"),
-        ("1\nimg.png 1 0 0 0 1 0 0 0 1 1 0 0 0 2 0 0 0 1 0 0 0\n", "not a rotation"),
-        ("one\n", "image count"),
+        ("bad_par.txt", "2\nimg.png 1 2 3\n", "22 fields"),
+        ("bad_par.txt", "1\nimg.png " + " ".join(["1"] * 20) + " x\n", "not a number"),
+        ("bad_par.txt", "3\nimg.png 1 0 0 0 1 0 0 0 1 1 0 0 0 1 0 0 0 1 0 0 0\n", "header says 3"),
+        ("bad_par.txt", "1\nimg.png 1 0 0 0 1 0 0 0 1 1 0 0 0 2 0 0 0 1 0 0 0\n", "not a rotation"),
+        ("bad_par.txt", "one\n", "image count"),
+        ("K_bad.txt", "1 0 0\n0 1 0\n", "3 rows"),
+        ("K_bad.txt", "1 0 0\n0 1 0\n0 5 1\n", "not an intrinsics"),
+        ("K_bad.txt", "1 0 a\n0 1 0\n0 0 1\n", "not a number"),
     ],
 )
-def test_read_middlebury_par_malformed(tmp_path, text, problem):
-    path = tmp_path / "bad_par.txt"
+def test_malformed_calibration_files_are_named(tmp_path, file, text, problem):
+    """Middlebury *_par.txt and K.txt: the error names the file and the problem."""
+    path = tmp_path / file
     path.write_text(text)
+    reader = ct.read_middlebury_par if file.endswith("_par.txt") else ct.read_k_txt
     with pytest.raises(InputError, match=problem) as e:
-        sfm.read_middlebury_par(path)
-    assert "bad_par.txt" in str(e.value)
+        reader(path)
+    assert file in str(e.value)
 
 
 def test_read_k_txt_crlf(tmp_path):
     path = tmp_path / "K.txt"
     path.write_bytes(b"2905.88 0 1416 \r\n0 2905.88 1064\r\n0 0 1")  # as Sceaux's K.txt
-    np.testing.assert_allclose(sfm.read_k_txt(path), intrinsics(2905.88, 2905.88, 1416, 1064))
-
-
-@pytest.mark.parametrize(
-    "text, problem",
-    [
-        ("1 0 0\n0 1 0\n", "3 rows"),
-        ("1 0 0\n0 1 0\n0 5 1\n", "not an intrinsics"),
-        ("1 0 a\n0 1 0\n0 0 1\n", "not a number"),
-    ],
-)
-def test_read_k_txt_malformed(tmp_path, text, problem):
-    path = tmp_path / "K_bad.txt"
-    path.write_text(text)
-    with pytest.raises(InputError, match=problem) as e:
-        sfm.read_k_txt(path)
-    assert "K_bad.txt" in str(e.value)
+    np.testing.assert_allclose(ct.read_k_txt(path), intrinsics(2905.88, 2905.88, 1416, 1064))
 
 
 def test_read_colmap_text_model_malformed(tmp_path):
     (tmp_path / "cameras.txt").write_text("# comment\n1 PINHOLE 640 480 500 500 320\n")
     (tmp_path / "images.txt").write_text("")
     with pytest.raises(InputError, match="needs 4 parameters") as e:
-        sfm.read_colmap_text_model(tmp_path)
+        ct.read_colmap_text_model(tmp_path)
     assert "cameras.txt" in str(e.value)
     (tmp_path / "cameras.txt").write_text("1 PINHOLE 640 480 500 500 320 240\n")
     (tmp_path / "images.txt").write_text("1 1 0 0 0 0 0 0 7 a.png\n\n")
     with pytest.raises(InputError, match="camera 7 not in") as e:
-        sfm.read_colmap_text_model(tmp_path)
+        ct.read_colmap_text_model(tmp_path)
     assert "images.txt" in str(e.value)
     with pytest.raises(InputError, match="cannot read"):
-        sfm.read_colmap_text_model(tmp_path / "missing")
+        ct.read_colmap_text_model(tmp_path / "missing")
 
 
 # ------------------------------------------------------------------------------------------
@@ -194,8 +201,8 @@ def _synthetic_model(n_views=4, n_points=30, seed=0) -> SparseModel:
 
 def test_colmap_text_round_trip(tmp_path):
     model = _synthetic_model()
-    sfm.write_colmap_text(model, tmp_path / "sparse")
-    back = sfm.read_colmap_text_model(tmp_path / "sparse")
+    ct.write_colmap_text(model, tmp_path / "sparse")
+    back = ct.read_colmap_text_model(tmp_path / "sparse")
     assert sorted(back) == ["v0", "v1", "v2"]  # the unregistered view is not written
     for i, name in enumerate(model.names[:3]):
         K, pose, w, h = back[name]
@@ -217,11 +224,15 @@ def test_colmap_text_round_trip(tmp_path):
     np.testing.assert_allclose(img.points2D[0].xy, model.obs_uv[0] + 0.5, atol=1e-9)
 
 
-def test_write_points_ply(tmp_path):
+def test_export_writes_the_sparse_ply(tmp_path):
+    """sparse.ply: binary little-endian float x, y, z and uchar colours (tasks.io.ply)."""
+    model = _synthetic_model(n_points=2)
     xyz = np.array([[0.0, 1.0, 2.0], [-1.5, 2.5, 1e3]])
     rgb = np.array([[255, 0, 10], [1, 2, 3]], np.uint8)
-    path = tmp_path / "p.ply"
-    sfm.write_points_ply(xyz, rgb, path)
+    model.points_xyz, model.points_rgb = xyz, rgb
+    exports = sfm.export_model(model, tmp_path)
+    path = tmp_path / exports["sparse_ply"]
+    assert read_ply(path)["colors"].tolist() == rgb.tolist()
     raw = path.read_bytes()
     head, body = raw.split(b"end_header\n")
     assert b"binary_little_endian" in head and b"element vertex 2" in head
@@ -305,8 +316,8 @@ def _texture(w, h, seed=0):
 
 def test_extract_features_matches_colmap_database_route(tmp_path):
     rgb = _texture(900, 600)
-    image = ImageArtifact(name="tex", source="synthetic", ok=True, rgb=rgb)
-    params = {"max_image_size": 450, "max_num_features": 2000}
+    image = ImageArtifact(name="tex", source="file", ok=True, rgb=rgb)
+    params = only(sfm.EXTRACT_KEYS, max_image_size=450, max_num_features=2000)
     f = sfm.extract_features(image, None, params)
     assert (f.width, f.height, f.extraction_width, f.extraction_height) == (900, 600, 450, 300)
     assert f.keypoints.dtype == np.float32 and f.keypoints.shape[1] == 6
@@ -316,7 +327,7 @@ def test_extract_features_matches_colmap_database_route(tmp_path):
     # Same as pycolmap.extract_features on a one-image database (bit for bit).
     (tmp_path / "img").mkdir()
     cv2.imwrite(str(tmp_path / "img" / "tex.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    opts = sfm._extraction_options(sfm._params(params))
+    opts = sfm._extraction_options(params)
     pycolmap.extract_features(
         str(tmp_path / "db.db"),
         str(tmp_path / "img"),
@@ -330,31 +341,87 @@ def test_extract_features_matches_colmap_database_route(tmp_path):
 
 
 def test_extract_features_rejects_bad_image():
-    bad = ImageArtifact(name="x", source="/some/x.png", ok=False, problem="truncated file")
+    bad = ImageArtifact(name="x", source="file", ok=False, problem="truncated file")
     with pytest.raises(InputError, match="truncated file"):
-        sfm.extract_features(bad, None, {})
-    with pytest.raises(ValueError, match="unknown sfm params"):
-        sfm.extract_features(bad, None, {"max_image_sise": 3})
+        sfm.extract_features(bad, None, only(sfm.EXTRACT_KEYS))
+    # a misspelt value fails (the schema knows every value) ...
+    with pytest.raises(KeyError, match="max_image_sise"):
+        defaults(sfm.ColmapSfmConfig, max_image_sise=3)
+    # ... and a missing one is an error, not its default
+    good = ImageArtifact(name="y", source="file", ok=True, rgb=_texture(64, 48))
+    with pytest.raises(KeyError, match="max_image_size"):
+        sfm.extract_features(good, None, {})
 
 
 def test_image_pairs():
-    assert sfm.image_pairs(4, {}) == [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
-    seq = sfm.image_pairs(10, {"method": "sequential", "overlap": 2, "quadratic_overlap": False})
+    def pairs(n, **kw):
+        return sfm.image_pairs(n, only(sfm.MATCH_KEYS, **kw))
+
+    assert pairs(4) == [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+    seq = pairs(10, method="sequential", overlap=2, quadratic_overlap=False)
     assert seq == sorted({(i, i + s) for i in range(10) for s in (1, 2) if i + s < 10})
-    quad = sfm.image_pairs(20, {"method": "sequential", "overlap": 4})
+    quad = pairs(20, method="sequential", overlap=4)
     assert (0, 8) in quad and (0, 5) not in quad and (0, 4) in quad
-    ring = sfm.image_pairs(
-        6, {"method": "sequential", "overlap": 1, "loop": True, "quadratic_overlap": False}
-    )
+    ring = pairs(6, method="sequential", overlap=1, loop=True, quadratic_overlap=False)
     assert (0, 5) in ring and len(ring) == 6
     with pytest.raises(ValueError, match="method"):
-        sfm.image_pairs(3, {"method": "vocab"})
+        pairs(3, method="vocab")
 
 
 def test_triangulate_needs_poses():
     f = sfm.Features(name="a", width=10, height=10)
     with pytest.raises(InputError, match="known poses"):
-        sfm.triangulate_known_poses([f], sfm.Matches(names=["a"]), meta_for(["a"], (10, 10)), {})
+        sfm.triangulate_known_poses(
+            [f], sfm.Matches(names=["a"]), meta_for(["a"], (10, 10)), only(sfm.TRIANGULATE_KEYS)
+        )
+
+
+# ------------------------------------------------------------------------------------------
+# Stage wiring: what each task reads, per-view tasks, keys
+# ------------------------------------------------------------------------------------------
+
+
+def test_every_value_is_read_by_a_task_and_the_log_level_by_none():
+    keys = [*sfm.EXTRACT_KEYS, *sfm.MATCH_KEYS, *sfm.MAP_KEYS]
+    assert set(keys) == set(sfm.DEFAULT_PARAMS) == set(SFM)
+    assert not set(sfm.EXTRACT_KEYS) & set(sfm.MATCH_KEYS) & set(sfm.MAP_KEYS)
+    assert set(sfm.TRIANGULATE_KEYS) == set(sfm.MAP_KEYS) - {"refine_intrinsics"}
+    assert sfm.KnownPosesSfmConfig.__inert__ == ("refine_intrinsics",)
+    assert "colmap_log_level" not in SFM  # verbosity is no config value, in no key
+    assert sfm._colmap_log_level() == 1  # WARNING unless the logger is at DEBUG
+
+
+def _sfm_graph(option="colmap", **sfm_values):
+    from tasks.datasets import indoor
+
+    scene = indoor.resolve_params({"n_views": 3, "width": 64, "height": 48, "texture_size": 16})
+    config = {
+        "dataset": {"impl": "tasks.datasets.indoor:plan_indoor", **scene},
+        "ingest": {"impl": "tasks.sparse.ingest:plan_ingest", "max_size": None, "min_images": 3},
+        "sfm": {"impl": f"tasks.sparse.sfm:plan_{option}", **SFM, **sfm_values},
+    }
+    g = GraphBuilder(config=config)
+    return g.stage("sfm")
+
+
+def test_plan_one_extract_per_view_and_declared_reads():
+    out = _sfm_graph()
+    assert list(out.features) == ["view_000", "view_001", "view_002"]
+    f = out.features["view_001"]
+    assert f.label == "sfm.extract[view_001]" and f.view == "view_001"
+    assert f.reads == tuple(f"sfm.{k}" for k in sfm.EXTRACT_KEYS)
+    assert out.matches.reads == tuple(f"sfm.{k}" for k in sfm.MATCH_KEYS)
+    assert out.model.label == "sfm.map" and out.model.name == "sfm.map"
+    assert out.model.inputs["features"] == list(out.features.values())
+    # a matching value re-matches but does not re-extract; a mapping value only re-maps
+    ratio = _sfm_graph(max_ratio=0.7)
+    assert [n.key for n in ratio.features.values()] == [n.key for n in out.features.values()]
+    assert ratio.matches.key != out.matches.key
+    mapping = _sfm_graph(init_min_tri_angle=8.0)
+    assert mapping.matches.key == out.matches.key and mapping.model.key != out.model.key
+    known = _sfm_graph("known_poses")
+    assert known.model.name == "sfm.triangulate" and known.model.label == "sfm.map"
+    assert _sfm_graph("known_poses", refine_intrinsics=True).model.key == known.model.key
 
 
 # ------------------------------------------------------------------------------------------
@@ -364,8 +431,15 @@ def test_triangulate_needs_poses():
 TEMPLE_SUBSET = [f"templeR{k:04d}" for k in range(13, 25)]  # 12 views, a gap-free arc
 
 
-def _extract_all(images, params):
-    return [sfm.extract_features(im, None, params) for im in images]
+def _extract_all(images, **overrides):
+    return [sfm.extract_features(im, None, only(sfm.EXTRACT_KEYS, **overrides)) for im in images]
+
+
+def _match(feats, K, **overrides):
+    return sfm.match_features(feats, only(sfm.MATCH_KEYS, **overrides), K)
+
+
+MAP = only(sfm.MAP_KEYS)
 
 
 @needs_data
@@ -373,9 +447,9 @@ def _extract_all(images, params):
 def test_temple_quick_pipeline():
     names = TEMPLE_SUBSET[:6]
     images = [load_image(TEMPLE / f"{n}.png") for n in names]
-    feats = _extract_all(images, {})
+    feats = _extract_all(images)
     lines: list[str] = []
-    matches = sfm.match_features(feats, {}, None, progress=lines.append)
+    matches = sfm.match_features(feats, only(sfm.MATCH_KEYS), None, progress=lines.append)
     assert lines[-1] == "matching 15/15 pairs"
     assert (
         matches.pair_ids.dtype == np.int32
@@ -393,7 +467,7 @@ def test_temple_quick_pipeline():
     d = np.abs(np.sum(x2 * Fx1, 1)) / np.linalg.norm(Fx1[:, :2], axis=1)
     assert np.median(d) < 1.0
     meta = temple_meta(names, with_k=False)
-    model = sfm.map_incremental(feats, matches, meta, {}, images=images, progress=lines.append)
+    model = sfm.map_incremental(feats, matches, meta, MAP, images=images, progress=lines.append)
     assert model.registered.all(), model.notes
     assert model.mean_reprojection_error_px < 1.0
     assert model.points_rgb.any()
@@ -405,7 +479,7 @@ def test_temple_quick_pipeline():
     mixed = temple_meta(names)
     mixed.camera_group = ["a"] * 3 + ["b"] * 3
     mixed.K[3:] = np.nan
-    model2 = sfm.map_incremental(feats, sfm.match_features(feats, {}, mixed.K), mixed, {})
+    model2 = sfm.map_incremental(feats, _match(feats, mixed.K), mixed, MAP)
     assert model2.registered.all(), model2.notes
     np.testing.assert_array_equal(model2.K[:3], mixed.K[:3])
     assert model2.K[3, 0, 0] != model2.K[3, 1, 1] or model2.K[3, 0, 0] != 768.0  # refined
@@ -416,17 +490,18 @@ def test_temple_quick_pipeline():
 @pytest.mark.data
 @pytest.mark.slow
 def test_temple_known_poses_triangulation():
-    par = sfm.read_middlebury_par(TEMPLE / "templeR_par.txt")
+    par = ct.read_middlebury_par(TEMPLE / "templeR_par.txt")
     names = sorted(par)
     assert len(names) == 47
     images = [load_image(TEMPLE / f"{n}.png") for n in names]
     meta = temple_meta(names)
     t0 = time.perf_counter()
-    feats = _extract_all(images, {})
+    feats = _extract_all(images)
     t1 = time.perf_counter()
-    matches = sfm.match_features(feats, {}, meta.K)
+    matches = _match(feats, meta.K)
     t2 = time.perf_counter()
-    model = sfm.triangulate_known_poses(feats, matches, meta, {}, images=images)
+    tri = only(sfm.TRIANGULATE_KEYS)
+    model = sfm.triangulate_known_poses(feats, matches, meta, tri, images=images)
     t3 = time.perf_counter()
     lo, hi = TEMPLE_BOX[0] - 0.01, TEMPLE_BOX[1] + 0.01
     inside = ((model.points_xyz >= lo) & (model.points_xyz <= hi)).all(1).mean()
@@ -443,16 +518,22 @@ def test_temple_known_poses_triangulation():
     assert model.mean_reprojection_error_px < 1.0
 
 
+@pytest.fixture(scope="module")
+def temple_subset():
+    """The 12 temple views of TEMPLE_SUBSET: images, SIFT features, verified matches."""
+    images = [load_image(TEMPLE / f"{n}.png") for n in TEMPLE_SUBSET]
+    feats = _extract_all(images)
+    return images, feats, _match(feats, None)
+
+
 @needs_data
 @pytest.mark.data
 @pytest.mark.slow
-def test_temple_subset_mapping_against_par_poses():
-    images = [load_image(TEMPLE / f"{n}.png") for n in TEMPLE_SUBSET]
-    feats = _extract_all(images, {})
-    matches = sfm.match_features(feats, {}, None)
+def test_temple_subset_mapping_against_par_poses(temple_subset):
+    images, feats, matches = temple_subset
     meta = temple_meta(TEMPLE_SUBSET, with_k=False)
     t0 = time.perf_counter()
-    model = sfm.map_incremental(feats, matches, meta, {}, images=images)
+    model = sfm.map_incremental(feats, matches, meta, MAP, images=images)
     dt = time.perf_counter() - t0
     m = sfm.sfm_metrics(model, meta).values
     print(
@@ -468,7 +549,7 @@ def test_temple_subset_mapping_against_par_poses():
     assert m["sfm.rotation_error_deg"] < 1.0
     # With the par calibration held fixed.
     meta_k = temple_meta(TEMPLE_SUBSET)
-    model_k = sfm.map_incremental(feats, sfm.match_features(feats, {}, meta_k.K), meta_k, {})
+    model_k = sfm.map_incremental(feats, _match(feats, meta_k.K), meta_k, MAP)
     mk = sfm.sfm_metrics(model_k, meta_k).values
     print(
         f"temple 12 views, K fixed: {mk['sfm.registered_views']}/12, "
@@ -482,16 +563,14 @@ def test_temple_subset_mapping_against_par_poses():
 @needs_data
 @pytest.mark.data
 @pytest.mark.slow
-def test_mapping_is_deterministic():
-    images = [load_image(TEMPLE / f"{n}.png") for n in TEMPLE_SUBSET]
-    feats = _extract_all(images, {})
-    matches = sfm.match_features(feats, {}, None)
-    matches2 = sfm.match_features(feats, {"pairs_per_batch": 7}, None)
+def test_mapping_is_deterministic(temple_subset):
+    _, feats, matches = temple_subset
+    matches2 = _match(feats, None, pairs_per_batch=7)
     for key in ("pair_ids", "offsets", "inliers", "config", "F", "H"):
         np.testing.assert_array_equal(getattr(matches, key), getattr(matches2, key))
     meta = temple_meta(TEMPLE_SUBSET, with_k=False)
-    a = sfm.map_incremental(feats, matches, meta, {})
-    b = sfm.map_incremental(feats, matches, meta, {})
+    a = sfm.map_incremental(feats, matches, meta, MAP)
+    b = sfm.map_incremental(feats, matches, meta, MAP)
     np.testing.assert_array_equal(a.registered, b.registered)
     np.testing.assert_allclose(a.cam_from_world, b.cam_from_world, atol=1e-6)
     np.testing.assert_allclose(a.points_xyz, b.points_xyz, atol=1e-6)
@@ -506,18 +585,17 @@ def test_sceaux_castle_fixed_calibration(tmp_path):
     paths = sorted(SCEAUX.glob("*.JPG"))
     assert len(paths) == 11
     images = [load_image(p) for p in paths]
-    K = sfm.read_k_txt(SCEAUX / "K.txt")
+    K = ct.read_k_txt(SCEAUX / "K.txt")
     n = len(images)
     meta = meta_for(
         [im.name for im in images], images[0].size, K=np.repeat(K[None], n, 0), fixed=True
     )
-    params = {"max_image_size": 1600}
     t0 = time.perf_counter()
-    feats = _extract_all(images, params)
+    feats = _extract_all(images, max_image_size=1600)
     t1 = time.perf_counter()
-    matches = sfm.match_features(feats, params, meta.K)
+    matches = _match(feats, meta.K)
     t2 = time.perf_counter()
-    model = sfm.map_incremental(feats, matches, meta, params, images=images)
+    model = sfm.map_incremental(feats, matches, meta, MAP, images=images)
     t3 = time.perf_counter()
     print(
         f"\nsceaux (cap 1600): extract {t1 - t0:.1f} s "
@@ -529,7 +607,6 @@ def test_sceaux_castle_fixed_calibration(tmp_path):
     assert model.registered.all(), model.notes
     np.testing.assert_allclose(model.K, meta.K)  # held fixed
     assert model.mean_reprojection_error_px < 1.5
-    sfm.write_colmap_text(model, tmp_path / "sparse")
-    back = sfm.read_colmap_text_model(tmp_path / "sparse")
+    ct.write_colmap_text(model, tmp_path / "sparse")
+    back = ct.read_colmap_text_model(tmp_path / "sparse")
     np.testing.assert_allclose(back[images[0].name][0], K, atol=1e-6)
-    sfm.write_points_ply(model.points_xyz, model.points_rgb, tmp_path / "points.ply")

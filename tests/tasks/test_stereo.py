@@ -9,12 +9,19 @@ import cv2
 import numpy as np
 import pytest
 
-from tasks import scene as SC
-from tasks import stereo as S
-from tasks.artifacts import InputError
+from pipeline.taskdef import defaults
+from tasks.core.artifacts import InputError
+from tasks.datasets import indoor as SC
+from tasks.dense import stereo as S
 from tests.conftest import DATA, needs_data
+from tests.tasks.planning import stand_in
 
 H, W = 240, 320
+
+
+def _p(**overrides) -> dict:
+    """The stage's defaults with ``overrides``: what a run passes to the functions."""
+    return defaults(S.SgbmStereoConfig, **overrides)
 
 
 def _texture(seed: int = 0, width: int = W + 200) -> np.ndarray:
@@ -42,13 +49,13 @@ def slanted():
 
 def test_slanted_plane_subpixel_and_depth(slanted):
     left, right, gt = slanted
-    disp, conf = S.compute_disparity(left, right, {})
+    disp, conf = S.compute_disparity(left, right, _p())
     assert disp.shape == (H, W) and disp.dtype == np.float32 and conf.dtype == np.float32
     err = np.abs(disp - gt)
     assert np.mean(err <= 0.25) > 0.95, np.mean(err <= 0.25)
     assert 0.0 <= conf.min() and conf.max() <= 1.0
     K = np.array([[500.0, 0, (W - 1) / 2], [0, 500.0, (H - 1) / 2], [0, 0, 1]])
-    sd = S.stereo_depth(left, right, K, 0.1, {}, name="plane")
+    sd = S.stereo_depth(left, right, K, 0.1, _p(), name="plane")
     valid = np.isfinite(sd.disparity_px)
     assert valid.mean() > 0.99
     np.testing.assert_allclose(sd.depth_z_m[valid], 0.1 * 500.0 / sd.disparity_px[valid], 1e-6)
@@ -60,7 +67,7 @@ def test_constant_shift_is_exact():
     tex = _texture(1, W)
     left = _grey3(tex)
     right = np.roll(left, -7, axis=1)  # right(x) = left(x + 7): d = 7 everywhere
-    disp, _ = S.compute_disparity(left, right, {}, min_disparity=0, num_disparities=32)
+    disp, _ = S.compute_disparity(left, right, _p(), min_disparity=0, num_disparities=32)
     assert np.mean(np.abs(disp - 7.0) <= 0.25) > 0.98
     assert np.nanmedian(disp) == pytest.approx(7.0, abs=0.02)
 
@@ -77,7 +84,7 @@ def test_lr_check_marks_occlusion_and_confidence_is_lower_there():
     right[y0:y1, x0 - 20 : x1 - 20] = fg[y0:y1, x0:x1]
     gt = np.full((H, W), 6.0, np.float32)
     gt[y0:y1, x0:x1] = 20.0
-    out = S._compute(_grey3(left), _grey3(right), {}, 0, 32)
+    out = S._compute(_grey3(left), _grey3(right), _p(), 0, 32)
     occ = np.zeros((H, W), bool)
     occ[y0 + 5 : y1 - 5, x0 - 12 : x0 - 2] = True  # inside the hidden strip (14 px)
     vis = np.zeros((H, W), bool)
@@ -106,9 +113,9 @@ def test_disparity_metrics_counts_invalid_as_bad():
 
 
 def test_disparity_range():
-    assert S.disparity_range(450, dict(S.DEFAULT_PARAMS)) == (0, 64)
-    assert S.disparity_range(384, dict(S.DEFAULT_PARAMS)) == (0, 48)
-    p = dict(S.DEFAULT_PARAMS, depth_range_m=[0.5, 5.0])
+    assert S.disparity_range(450, _p()) == (0, 64)
+    assert S.disparity_range(384, _p()) == (0, 48)
+    p = _p(depth_range_m=[0.5, 5.0])
     lo, num = S.disparity_range(640, p, fx=525.0, baseline_m=0.1)
     assert num % 16 == 0 and lo <= 525 * 0.1 / 5.0 and lo + num > 525 * 0.1 / 0.5
     assert S.disparity_range(640, dict(p, num_disparities=40, min_disparity=3)) == (3, 48)
@@ -131,43 +138,81 @@ def test_bad_input_names_the_file(tmp_path):
     K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
     for b in (0.0, -0.1):
         with pytest.raises(InputError, match=rf"view_007: stereo baseline_m={b} must be > 0"):
-            S.stereo_depth(tex, tex, K, b, {}, name="view_007")
+            S.stereo_depth(tex, tex, K, b, _p(), name="view_007")
     with pytest.raises(InputError, match=r"different sizes: view_007 left is 320x240.*310x240"):
-        S.stereo_depth(tex, tex[:, :-10], K, 0.1, {}, name="view_007")
-    with pytest.raises(ValueError, match="unknown stereo params"):
-        S.compute_disparity(tex, tex, {"blocksize": 5})
+        S.stereo_depth(tex, tex[:, :-10], K, 0.1, _p(), name="view_007")
+    with pytest.raises(KeyError, match="blocksize"):
+        _p(blocksize=5)
+    with pytest.raises(ValueError, match="stereo mode 'magic'"):
+        S.compute_disparity(tex, tex, _p(mode="magic"))
+
+
+# Stand-in upstream stages for planning tests: two rendered views of a scene with ground truth
+# (the tasks are declared, never run).
+
+
+_fake_scene = stand_in("test.scene")
+
+
+_fake_render = stand_in("test.render")
+
+
+def plan_fake_scene(cfg: dict, g):
+    from tasks.core.outputs import DatasetOutput, ViewInput
+
+    scene = g.task(_fake_scene)
+    renders = g.map(_fake_render, {f"view_{i:03d}": {"inputs": {"scene": scene}} for i in (0, 1)})
+    views = {n: ViewInput(name=n, render=r) for n, r in renders.items()}
+    return DatasetOutput(meta=scene, views=views, ground_truth=True, renders=renders)
+
+
+def plan_fake_ingest(cfg: dict, g):
+    from tasks.core.outputs import IngestOutput
+
+    ds = g.stage("dataset")
+    return IngestOutput(images={}, meta=ds.meta)
+
+
+def plan_no_pairs(cfg: dict, g):
+    from tasks.core.outputs import DatasetOutput
+
+    return DatasetOutput(meta=g.task(_fake_scene), views={})
+
+
+def _graph(dataset_planner: str, **stereo):
+    from pipeline.graph import GraphBuilder
+
+    here = "tests.tasks.test_stereo"
+    return GraphBuilder(
+        config={
+            "dataset": {"impl": f"{here}:{dataset_planner}"},
+            "ingest": {"impl": f"{here}:plan_fake_ingest"},
+            "stereo": {"impl": "tasks.dense.stereo:plan_sgbm", **_p(**stereo)},
+        }
+    )
 
 
 def test_planner_needs_stereo_pairs():
-    class G:
-        def stage(self, name):
-            return {"meta": None, "views": [], "images": []}
-
     with pytest.raises(InputError, match="stereo needs stereo pairs"):
-        S.plan_sgbm(dict(S.DEFAULT_PARAMS), G())
+        _graph("plan_no_pairs").stage("stereo")
 
 
 def test_evaluation_keys_do_not_touch_the_matching_tasks():
-    class G:
-        config = {"ingest": {"impl": "tasks.ingest:plan_ingest"}}
-
-        def __init__(self):
-            self.declared = {}
-
-        def stage(self, name):
-            views = [{"name": f"view_{i:03d}"} for i in range(2)]
-            return {"views": views, "renders": ["r0", "r1"], "meta": "meta"}
-
-        def task(self, fn, **kw):
-            self.declared[kw.get("label") or kw["name"]] = kw
-            return kw.get("label") or kw["name"]
-
-    g = G()
-    out = S.plan_sgbm({**S.DEFAULT_PARAMS, "tau_m": 0.01}, g)
-    assert out["depths"] == ["stereo.sgbm[view_000]", "stereo.sgbm[view_001]"]
-    sgbm = g.declared["stereo.sgbm[view_000]"]["params"]
-    assert not set(S.EVAL_KEYS) & set(sgbm) and set(sgbm) == set(S.SGBM_KEYS)
-    assert g.declared["stereo.cloud_metrics"]["params"]["tau_m"] == 0.01
+    out = _graph("plan_fake_scene", tau_m=0.01).stage("stereo")
+    assert list(out.depths) == ["view_000", "view_001"]
+    assert out.depths["view_000"].label == "stereo.sgbm[view_000]"
+    eval_keys = {"tau_m", "eval_spacing_m", "eval_stride", "eval_min_confidence"}
+    sgbm = out.depths["view_000"].params
+    assert not eval_keys & set(sgbm) and set(sgbm) == set(S.DEFAULT_PARAMS) - eval_keys
+    assert out.cloud_metrics.params["tau_m"] == 0.01
+    # changing an evaluation value changes the evaluation's key only
+    other = _graph("plan_fake_scene", tau_m=0.02).stage("stereo")
+    assert [n.key for n in other.depths.values()] == [n.key for n in out.depths.values()]
+    assert other.metrics.key == out.metrics.key
+    assert other.cloud_metrics.key != out.cloud_metrics.key
+    # and a matching value the matching tasks' keys
+    bs = _graph("plan_fake_scene", block_size=5).stage("stereo")
+    assert all(bs.depths[n].key != out.depths[n].key for n in out.depths)
 
 
 def test_pipeline_on_the_indoor_scene(tmp_path):
@@ -176,11 +221,11 @@ def test_pipeline_on_the_indoor_scene(tmp_path):
     small = {"n_views": 2, "width": 160, "height": 120, "fx": 131.25, "fy": 131.25}
     config = {
         "dataset": {
-            "impl": "tasks.scene:plan_indoor",
+            "impl": "tasks.datasets.indoor:plan_indoor",
             **{**SC.DEFAULT_PARAMS, **small, "texture_size": 128},
         },
-        "ingest": {"impl": "tasks.ingest:plan_ingest", "max_size": None, "min_images": 1},
-        "stereo": {"impl": "tasks.stereo:plan_sgbm", **S.DEFAULT_PARAMS},
+        "ingest": {"impl": "tasks.sparse.ingest:plan_ingest", "max_size": None, "min_images": 1},
+        "stereo": {"impl": "tasks.dense.stereo:plan_sgbm", **S.DEFAULT_PARAMS},
         "cache": {"root": str(tmp_path / "cache")},
         "cluster": {"kind": "threads", "workers": 2},
     }
@@ -218,7 +263,7 @@ def test_middlebury_bad_pixel_rates():
     for name, target in MIDDLEBURY_BAD1.items():
         left, right, gt, meta = S.read_middlebury_pair(DATA / "middlebury_stereo" / name)
         assert gt is not None and left.shape[:2] == gt.shape, meta
-        disp, conf = S.compute_disparity(left, right, {})
+        disp, conf = S.compute_disparity(left, right, _p())
         m = S.disparity_metrics(disp, gt)
         rows[name] = m
         assert m["bad1"] <= target, (name, m)

@@ -1,21 +1,33 @@
-"""Tests of tasks.texture: visibility, MRF labelling, photo-consistency, atlas, exports.
+"""Tests of tasks.surface.texture: visibility, MRF labelling, photo-consistency, atlas, exports.
 
 The scenes are tiny synthetic textured quads / cubes whose "photos" are rendered by ray casting
-(tasks.heldout.render_textured) from a ground-truth texture, so every answer is known.
+(tasks.analysis.heldout.render_textured) from a ground-truth texture, so every answer is known.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from itertools import product
 
 import numpy as np
 import pytest
 
-from tasks import texture as tx
-from tasks.artifacts import ImageArtifact, InputError, SparseModel, TexturedMesh
-from tasks.geometry import intrinsics, look_at
-from tasks.heldout import compare, render_textured
+from pipeline.graph import GraphBuilder
+from pipeline.taskdef import defaults, task, taskdef
+from tasks.analysis.heldout import compare, render_textured
+from tasks.core.artifacts import (
+    ImageArtifact,
+    InputError,
+    SparseModel,
+    TexturedMesh,
+    ViewSelection,
+)
+from tasks.core.geometry import intrinsics, look_at
+from tasks.core.outputs import IngestOutput, MeshOutput, SfmOutput, TextureOutput, ViewsOutput
+from tasks.core.raycast import RayCaster
+from tasks.surface import exports, labelling, visibility
+from tasks.surface import texture as tx
 
 W, H = 320, 240
 K = intrinsics(300.0, 300.0, 159.5, 119.5)
@@ -75,7 +87,16 @@ def cam(eye, target=(0.0, 0.0, 0.0)):
     return look_at(eye, target, up=(0.0, 1.0, 0.0))
 
 
-P = {"seam_levelling": False}
+def mrf(**overrides) -> dict:
+    """texture=mrf's values with ``overrides`` (what a run passes the task)."""
+    return defaults(tx.MrfTextureConfig, **overrides)
+
+
+def vtx(**overrides) -> dict:
+    return defaults(tx.VertexTextureConfig, **overrides)
+
+
+P = mrf(seam_levelling=False)
 
 
 # ------------------------------------------------------------------------------------------
@@ -85,7 +106,7 @@ P = {"seam_levelling": False}
 
 def test_face_adjacency_of_a_grid():
     _, F, _ = grid_quad(3)
-    pairs, verts = tx.face_adjacency(F)
+    pairs, verts = labelling.face_adjacency(F)
     # a 3x3 grid of squares, each two triangles: 9 diagonals + 2 * 3 * 2 inner grid edges
     assert len(pairs) == 9 + 12
     for (f, g), (a, b) in zip(pairs, verts):
@@ -100,7 +121,7 @@ def test_bilinear_matches_cv2_remap():
     x = rng.uniform(0, 39, 500).astype(np.float32)
     y = rng.uniform(0, 29, 500).astype(np.float32)
     ref = cv2.remap(img.astype(np.float32), x[None], y[None], cv2.INTER_LINEAR)[0]
-    assert np.allclose(tx.bilinear(img, x, y), ref, atol=1e-3)
+    assert np.allclose(visibility.bilinear(img, x, y), ref, atol=1e-3)
 
 
 # ------------------------------------------------------------------------------------------
@@ -115,7 +136,7 @@ def _brute_force(D, pairs, w):
         lab = np.array(lab)
         if not np.isfinite(D[lab, np.arange(n)]).all():
             continue
-        e = tx.potts_energy(D, lab, pairs, w)
+        e = labelling.potts_energy(D, lab, pairs, w)
         best = min(best, (e, tuple(lab)), key=lambda t: t[0])
     return best
 
@@ -126,10 +147,10 @@ def test_alpha_expansion_two_labels_is_the_exact_minimum():
         n = 10
         D = rng.uniform(-1, 0, (2, n))
         pairs = np.array([(i, i + 1) for i in range(n - 1)] + [(0, 5), (2, 7)])
-        lab, info = tx.alpha_expansion(D, pairs, 0.4)
+        lab, info = labelling.alpha_expansion(D, pairs, 0.4)
         e_best, _ = _brute_force(D, pairs, 0.4)
         assert info["energy"] == pytest.approx(e_best, abs=1e-9)
-        assert tx.potts_energy(D, lab, pairs, 0.4) == pytest.approx(info["energy"])
+        assert labelling.potts_energy(D, lab, pairs, 0.4) == pytest.approx(info["energy"])
 
 
 def test_alpha_expansion_three_labels_within_the_potts_bound_and_never_worse():
@@ -139,7 +160,7 @@ def test_alpha_expansion_three_labels_within_the_potts_bound_and_never_worse():
     for _ in range(4):
         D = rng.uniform(-1, 0, (3, n))
         D[rng.integers(0, 3, 3), rng.integers(0, n, 3)] = np.inf  # some labels not allowed
-        lab, info = tx.alpha_expansion(D, pairs, 0.3)
+        lab, info = labelling.alpha_expansion(D, pairs, 0.3)
         assert np.isfinite(D[lab, np.arange(n)]).all()
         assert info["energy"] <= info["energy_start"] + 1e-12
         e_best, _ = _brute_force(D, pairs, 0.3)
@@ -150,7 +171,7 @@ def test_alpha_expansion_three_labels_within_the_potts_bound_and_never_worse():
 
 def test_face_with_no_allowed_label_stays_unlabelled():
     D = np.array([[-1.0, np.inf, -0.5], [-0.2, np.inf, -0.6]])
-    lab, _ = tx.alpha_expansion(D, np.array([[0, 1], [1, 2]]), 1.0)
+    lab, _ = labelling.alpha_expansion(D, np.array([[0, 1], [1, 2]]), 1.0)
     assert lab[1] == -1 and lab[0] >= 0 and lab[2] >= 0
 
 
@@ -172,9 +193,13 @@ def test_frontal_view_wins(quad):
         view("frontal", gt, cam([0.0, 0.0, 3.0])),
         view("far", gt, cam([0.0, 0.3, 6.0])),  # frontal but at twice the distance
     ]
-    tm = tx.texture_mrf(V, F, views, P)
+    times = {}
+    tm = tx.texture_mrf(V, F, views, P, times=times)
     assert np.all(tm.face_view == 1), np.bincount(tm.face_view + 1)
     assert tm.stats["texture.seam_edges"] == 0 and tm.stats["texture.faces_unseen"] == 0
+    # the phases' seconds go to the caller, not into the (cached) result
+    assert set(times) == {"visibility", "outliers", "labelling", "levelling", "atlas", "total"}
+    assert not any("seconds" in k for k in tm.stats)
 
 
 def test_retextured_render_matches_the_photo(quad):
@@ -204,9 +229,9 @@ def test_occluded_view_is_excluded():
     left = cam([-0.9, 0.0, 3.0], (-0.9, 0.0, 0.0))  # frontal to the left half
     right = cam([0.9, -0.3, 3.0], (0.3, 0.0, 0.0))
     views = [view("left", scene, left), view("right", scene, right)]
-    obs = tx.observe_faces(Va, Fa, views, tx.DEFAULT_PARAMS)
+    obs = visibility.observe_faces(Va, Fa, views, mrf())
     # ground truth: the centroid ray of the face towards "left" hits the occluder
-    normals, cent, _ = tx.face_geometry(Va, Fa)
+    normals, cent, _ = visibility.face_geometry(Va, Fa)
     c = -left[:, :3].T @ left[:, 3]
     d = cent[: len(F)] - c
     s = (1.5 - c[2]) / d[:, 2]
@@ -231,15 +256,15 @@ def test_views_that_see_a_face_at_an_occlusion_edge_are_penalised():
     near = cam([0.0, 0.0, 3.0])  # closer: the best data term, but the occluder's edges
     far = cam([0.0, -1.2, 4.2])
     views = [view("near", scene, near), view("far", scene, far)]
-    obs = tx.observe_faces(Va, Fa, views, {"edge_penalty": 1.0})
-    _, cent, _ = tx.face_geometry(Va, Fa)
+    obs = visibility.observe_faces(Va, Fa, views, mrf(edge_penalty=1.0))
+    _, cent, _ = visibility.face_geometry(Va, Fa)
 
     def near_edges(pose):  # corners or centroid in the edge band, as texture_mrf tests
-        band = tx._depth_edges(tx.RayCaster(Va, Fa).cast(K, pose, W, H)[0], 0.03, 2)
+        band = visibility.depth_edges(RayCaster(Va, Fa).cast(K, pose, W, H)[0], 0.03, 2)
         out = np.zeros(len(F), bool)
         for X in (cent[: len(F)], V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]):
-            u, v, _ = tx._project(K, pose, X)
-            out |= tx._sample_mask(band, u, v, W, H)
+            u, v, _ = visibility.project_uvz(K, pose, X)
+            out |= visibility.sample_mask(band, u, v, W, H)
         return out
 
     at_edge = near_edges(near) & ~near_edges(far)
@@ -267,7 +292,7 @@ def test_faces_seen_by_no_view_get_empty_color(quad):
     assert np.array_equal(np.flatnonzero(unseen), np.arange(len(F), len(Fa)))
     assert tm.stats["texture.faces_unseen"] == len(F2)
     xy = tm.corner_px[unseen].reshape(-1, 2)
-    assert np.all(tx.bilinear(tm.atlas, xy[:, 0], xy[:, 1]) == [255, 0, 255])
+    assert np.all(visibility.bilinear(tm.atlas, xy[:, 0], xy[:, 1]) == [255, 0, 255])
     tv = tx.texture_vertex(Va, Fa, views, p)
     assert np.all(tv.vertex_colors[len(V) :] == [255, 0, 255])
     assert not np.any(np.all(tv.vertex_colors[: len(V)] == [255, 0, 255], axis=1))
@@ -276,11 +301,11 @@ def test_faces_seen_by_no_view_get_empty_color(quad):
 def test_a_mesh_no_view_sees_is_all_empty_color(quad):
     V, F, gt = quad
     behind = [view("under", gt, cam([0.0, 0.1, -3.0]))]  # sees the quad's back only
-    tm = tx.texture_mrf(V, F, behind, {"empty_color": [0, 255, 0]})
+    tm = tx.texture_mrf(V, F, behind, mrf(empty_color=[0, 255, 0]))
     assert np.all(tm.face_view == -1) and not tm.face_seen.any()
     assert tm.stats["texture.faces_unseen"] == len(F) and tm.stats["texture.patches"] == 0
     xy = tm.corner_px.reshape(-1, 2)
-    assert np.all(tx.bilinear(tm.atlas, xy[:, 0], xy[:, 1]) == [0, 255, 0])
+    assert np.all(visibility.bilinear(tm.atlas, xy[:, 0], xy[:, 1]) == [0, 255, 0])
     rgb, covered, hit = render_textured(tm, K, cam([0.0, 0.0, 3.0]), W, H)
     assert hit.any() and not covered.any()
 
@@ -305,14 +330,14 @@ def test_photo_consistency_rejects_a_moving_object(quad):
     yy, xx = np.mgrid[90:150, 130:190]
     stripes = ((xx // 3 + yy // 3) % 2).astype(bool)
     views[0].rgb[90:150, 130:190] = np.where(stripes[..., None], (255, 40, 230), (150, 0, 110))
-    normals, cent, _ = tx.face_geometry(V, F)
-    u, v, _ = tx._project(K, poses[0], cent)
+    normals, cent, _ = visibility.face_geometry(V, F)
+    u, v, _ = visibility.project_uvz(K, poses[0], cent)
     inside = (u > 135) & (u < 185) & (v > 95) & (v < 145)
     on = tx.texture_mrf(V, F, views, {**P, "smoothness": 0.0})
     off = tx.texture_mrf(V, F, views, {**P, "smoothness": 0.0, "outlier_rejection": False})
     assert np.all(off.face_view[inside] == 0)
     # where the quad's own colour differs from the shirt's, the frontal view is rejected
-    obs = tx.observe_faces(V, F, views, tx.DEFAULT_PARAMS)
+    obs = visibility.observe_faces(V, F, views, mrf())
     differs = np.linalg.norm(obs.colour[0].astype(float) - obs.colour[1], axis=1) > 80
     assert (inside & differs).sum() > 15
     assert not np.any(on.face_view[inside & differs] == 0)
@@ -326,14 +351,14 @@ def test_seam_levelling_removes_an_exposure_step(quad):
     a = view("a", gt, cam([-0.9, 0.0, 3.0], (-0.9, 0, 0)))
     b = view("b", gt, cam([0.9, 0.0, 3.0], (0.9, 0, 0)))
     b.rgb = np.clip(b.rgb.astype(int) + 30, 0, 255).astype(np.uint8)  # brighter exposure
-    p = {"smoothness": 1.0, "outlier_rejection": False}
+    p = mrf(smoothness=1.0, outlier_rejection=False)
     off = tx.texture_mrf(V, F, [a, b], {**p, "seam_levelling": False})
     on = tx.texture_mrf(V, F, [a, b], {**p, "seam_levelling": True})
     assert off.stats["texture.seam_edges"] > 0
     # the exposure step between the two sides, as a frontal render shows it
     front = cam([0.0, 0.0, 3.0])
     ref = photo(gt, front).astype(float)
-    _, prim, _ = tx.RayCaster(V, F).cast(K, front, W, H)
+    _, prim, _ = RayCaster(V, F).cast(K, front, W, H)
     steps = []
     for tm in (off, on):
         rgb, cov, _ = render_textured(tm, K, front, W, H)
@@ -365,12 +390,12 @@ def test_atlas_fits_the_max_size_by_scaling(quad):
 def test_vertex_colours_are_the_views_colours(quad):
     V, F, gt = quad
     views = [view("a", gt, cam([0.3, 0.0, 3.0])), view("b", gt, cam([-0.3, 0.2, 3.0]))]
-    tv = tx.texture_vertex(V, F, views, {})
+    tv = tx.texture_vertex(V, F, views, vtx())
     tm = TexturedMesh(
         vertices=V, faces=F.astype(np.int32), mode="vertex", vertex_colors=tv.vertex_colors
     )
     # every vertex's colour is its texture colour (up to the photos' resampling)
-    truth = tx.bilinear(gt.atlas, *grid_quad(16)[2].reshape(-1, 2).T).reshape(-1, 3, 3)
+    truth = visibility.bilinear(gt.atlas, *grid_quad(16)[2].reshape(-1, 2).T).reshape(-1, 3, 3)
     per_vertex = np.zeros((len(V), 3))
     per_vertex[F.reshape(-1)] = truth.reshape(-1, 3)
     assert np.median(np.abs(tv.vertex_colors - per_vertex)) < 12
@@ -390,15 +415,15 @@ def test_vertex_colours_are_the_views_colours(quad):
 
 def test_empty_mesh_is_a_clear_error():
     with pytest.raises(InputError, match="mesh is empty"):
-        tx.texture_mrf(np.zeros((0, 3)), np.zeros((0, 3), np.int32), [], {})
+        tx.texture_mrf(np.zeros((0, 3)), np.zeros((0, 3), np.int32), [], mrf())
     with pytest.raises(InputError, match="mesh is empty"):
-        tx.texture_vertex(np.zeros((3, 3)), np.zeros((0, 3), np.int32), [], {})
+        tx.texture_vertex(np.zeros((3, 3)), np.zeros((0, 3), np.int32), [], vtx())
 
 
 def test_no_usable_view_is_a_clear_error(quad):
     V, F, _ = quad
     with pytest.raises(InputError, match="no usable view"):
-        tx.texture_mrf(V, F, [], {})
+        tx.texture_mrf(V, F, [], mrf())
 
 
 def test_missing_image_is_skipped_with_a_warning_naming_it(quad, caplog):
@@ -427,11 +452,11 @@ def test_bad_params_are_refused(quad):
     V, F, gt = quad
     views = [view("v", gt, cam([0.0, 0.0, 3.0]))]
     with pytest.raises(InputError, match="empty_color"):
-        tx.texture_mrf(V, F, views, {"empty_color": [300, 0]})
+        tx.texture_mrf(V, F, views, mrf(empty_color=[300, 0]))
     with pytest.raises(InputError, match="smoothness"):
-        tx.texture_mrf(V, F, views, {"smoothness": -1.0})
-    with pytest.raises(ValueError, match="unknown texture params"):
-        tx.texture_mrf(V, F, views, {"smoothnes": 1.0})
+        tx.texture_mrf(V, F, views, mrf(smoothness=-1.0))
+    with pytest.raises(KeyError, match="smoothnes"):  # the schema knows its values
+        mrf(smoothnes=1.0)
 
 
 # ------------------------------------------------------------------------------------------
@@ -457,14 +482,14 @@ def textured_cube():
         view(f"c{k}", gt, cam(e))
         for k, e in enumerate([[2.0, 1.5, 1.8], [-1.8, -2.0, 1.5], [1.5, -1.7, -2.0]])
     ]
-    return tx.texture_mrf(V, F, views, {})
+    return tx.texture_mrf(V, F, views, mrf())
 
 
 def test_obj_mtl_png_written_and_loaded_by_pymeshlab(textured_cube, tmp_path):
     import pymeshlab
 
     tm = textured_cube
-    files = tx.write_obj(tm, tmp_path)
+    files = exports.write_obj(tm, tmp_path)
     assert [f.name for f in files] == ["mesh.obj", "mesh.mtl", "mesh.png"]
     ms = pymeshlab.MeshSet()
     ms.load_new_mesh(str(tmp_path / "mesh.obj"))
@@ -482,7 +507,7 @@ def test_glb_loads_with_trimesh_with_its_texture(textured_cube, tmp_path):
     import trimesh
 
     tm = textured_cube
-    path = tx.write_glb(tm, tmp_path / "mesh.glb")
+    path = exports.write_glb(tm, tmp_path / "mesh.glb")
     scene = trimesh.load(str(path))
     geoms = list(scene.geometry.values()) if hasattr(scene, "geometry") else [scene]
     assert len(geoms) == 1
@@ -499,13 +524,67 @@ def test_glb_loads_with_trimesh_with_its_texture(textured_cube, tmp_path):
 
 
 def test_vertex_ply_loads_with_open3d(quad, tmp_path):
-    from tasks._o3d import import_open3d
+    from tasks.core.o3d import import_open3d
 
     V, F, gt = quad
-    tv = tx.texture_vertex(V, F, [view("v", gt, cam([0.0, 0.0, 3.0]))], {})
-    path = tx.write_vertex_ply(tv, tmp_path / "mesh.ply")
+    tv = tx.texture_vertex(V, F, [view("v", gt, cam([0.0, 0.0, 3.0]))], vtx())
+    path = exports.write_vertex_ply(tv, tmp_path / "mesh.ply")
     o3d = import_open3d()
     m = o3d.io.read_triangle_mesh(str(path))
     assert len(m.triangles) == len(F) and m.has_vertex_colors()
     col = np.rint(np.asarray(m.vertex_colors) * 255).astype(np.uint8)
     assert np.array_equal(col, tv.vertex_colors)
+
+
+def test_each_option_reads_exactly_its_schema():
+    """texture=mrf's task reads every value, texture=vertex's its seven (none is inert)."""
+    for schema, fn in (
+        (tx.MrfTextureConfig, tx.mrf_task),
+        (tx.VertexTextureConfig, tx.vertex_task),
+    ):
+        values = {f.name for f in dataclasses.fields(schema)} - {"impl"}
+        assert set(taskdef(fn).reads) == values and schema.__inert__ == ()
+        assert taskdef(fn).name == "texture.mesh"
+    assert taskdef(tx.metrics_task).reads == ()
+
+
+# ------------------------------------------------------------------------------------------
+# Planners
+# ------------------------------------------------------------------------------------------
+
+
+@task("test.node", version="1")
+def _node(params):
+    return None
+
+
+def test_plans_texture_the_mesh_from_the_used_views_images():
+    for plan, cfg, keys in (
+        (tx.plan_mrf, mrf(), tx.MRF_KEYS),
+        (tx.plan_vertex, vtx(), tx.VERTEX_KEYS),
+    ):
+        sel = ViewSelection(names=["a", "b", "c"], used=np.array([True, False, True]))
+
+        class G(GraphBuilder):
+            def value(self, node, sel=sel):
+                return sel
+
+        g = G(config={"texture": {"impl": "x:y", **cfg}})
+        g._current_stage = "texture"
+
+        def n(name, g=g):
+            return g.task(_node, params={"id": name}, view=name)
+
+        g._outputs = {
+            "mesh": MeshOutput(mesh=n("mesh")),
+            "sfm": SfmOutput(features={}, matches=n("m"), model=n("model"), metrics=n("s")),
+            "views": ViewsOutput(selection=n("selection")),
+            "ingest": IngestOutput(images={v: n(f"image {v}") for v in "abc"}, meta=n("meta")),
+        }
+        out = plan(cfg, g)
+        assert isinstance(out, TextureOutput) and out.textured.name == "texture.mesh"
+        images = g.stage("ingest").images
+        assert out.textured.inputs["images"] == [images["a"], images["c"]]  # b is not used
+        assert out.textured.inputs["mesh"] is g.stage("mesh").mesh
+        assert set(out.textured.params) == set(keys)
+        assert out.metrics.inputs == {"textured": out.textured}

@@ -1,13 +1,29 @@
-"""Tests of tasks.views: subsets, source ranking (score, spread), depth ranges, roi."""
+"""Tests of the view selection (tasks.core.view_selection: subsets, source ranking (score,
+spread), depth ranges, roi) and of its stage, tasks.sparse.views."""
 
 from __future__ import annotations
+
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from tasks import views
-from tasks.artifacts import DatasetMeta, InputError, SparseModel
-from tasks.geometry import intrinsics, look_at, project
+from pipeline.graph import GraphBuilder
+from pipeline.taskdef import Params, defaults
+from tasks.core import view_selection as views
+from tasks.core.artifacts import DatasetMeta, InputError, SparseModel
+from tasks.core.geometry import intrinsics, look_at, project
+from tasks.core.roi import points_in_box
+from tasks.core.selection import held_out_of
+from tasks.sparse import views as stage
+
+VIEWS = defaults(stage.DefaultViewsConfig)  # every views value, as a run passes them
+
+
+def P(**overrides) -> Params:
+    """The views.select task's params: exactly its declared values."""
+    return Params({**VIEWS, **overrides}, "views.select")
+
 
 K = intrinsics(500.0, 500.0, 319.5, 239.5)
 
@@ -98,7 +114,7 @@ def test_subsets():
 
 def test_sources_are_near_neighbours_on_both_sides():
     model = ring_model()
-    sel = views.select_views(model, {"num_sources": 2})
+    sel = views.select_views(model, P(num_sources=2))
     n = len(model.names)
     for i in range(n):
         src = [j for j in sel.sources[i] if j >= 0]
@@ -113,7 +129,7 @@ def test_sources_are_near_neighbours_on_both_sides():
 def test_score_weights_angle_and_footprint():
     model = ring_model(n=24)
     used = np.ones(24, bool)
-    p = views._params({})
+    p = P()
     scores = views.pair_scores(model, used, p)
     assert np.all(np.diag(scores) == 0)
     # 15 deg neighbours saturate w_N; a tiny baseline is down-weighted by the angle term
@@ -130,7 +146,7 @@ def test_score_weights_angle_and_footprint():
 
 def test_depth_ranges_cover_the_points():
     model = ring_model()
-    sel = views.select_views(model, {"depth_percentiles": [0.0, 100.0], "depth_margin": 0.1})
+    sel = views.select_views(model, P(depth_percentiles=[0.0, 100.0], depth_margin=0.1))
     for i in range(len(model.names)):
         ids = model.obs_point[model.obs_view == i]
         z = model.points_xyz[ids] @ model.cam_from_world[i, 2, :3] + model.cam_from_world[i, 2, 3]
@@ -142,31 +158,31 @@ def test_depth_ranges_cover_the_points():
 def test_roi_clips_depth_ranges_and_is_mapped_to_the_model_frame():
     model = ring_model()
     roi = (np.array([-0.1, -0.1, -0.1]), np.array([0.1, 0.1, 0.1]))
-    full = views.select_views(model, {})
-    sel = views.select_views(model, {}, meta_of(model, roi))
+    full = views.select_views(model, P())
+    sel = views.select_views(model, P(), meta_of(model, roi))
     assert np.allclose(sel.roi_from_model, np.hstack([np.eye(3), np.zeros((3, 1))]), atol=1e-9)
     assert np.all(sel.depth_max_m <= full.depth_max_m + 1e-12)
     assert np.all(sel.depth_max_m - sel.depth_min_m < full.depth_max_m - full.depth_min_m)
     # the same box in a known frame that is a similarity of the model's
-    from tasks.geometry import compose
+    from tasks.core.geometry import compose
 
     ang = np.radians(30)
     R = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
     s, t = 2.5, np.array([1.0, -2.0, 0.5])
     box = (s * R @ roi[0] + t, s * R @ roi[1] + t)  # not axis aligned in general: use corners
     lo, hi = np.minimum(*box), np.maximum(*box)
-    sel2 = views.select_views(model, {}, meta_of(model, (lo, hi), (s, R, t)))
+    sel2 = views.select_views(model, P(), meta_of(model, (lo, hi), (s, R, t)))
     A = sel2.roi_from_model
     assert np.allclose(A, compose(s * R, t), atol=1e-9)
-    assert views.points_in_box(np.array([[0.0, 0.0, 0.0]]), A, lo, hi).all()
-    assert not views.points_in_box(np.array([[5.0, 0.0, 0.0]]), A, lo, hi).any()
+    assert points_in_box(np.array([[0.0, 0.0, 0.0]]), A, lo, hi).all()
+    assert not points_in_box(np.array([[5.0, 0.0, 0.0]]), A, lo, hi).any()
 
 
 def test_roi_without_known_poses_is_ignored(caplog):
     model = ring_model()
     meta = meta_of(model, (np.full(3, -0.1), np.full(3, 0.1)))
     meta.poses_known = False
-    sel = views.select_views(model, {}, meta)
+    sel = views.select_views(model, P(), meta)
     assert sel.roi_min is None and "ignored" in caplog.text
 
 
@@ -175,11 +191,13 @@ def test_bad_inputs():
     model.registered[:] = False
     model.registered[0] = True
     with pytest.raises(InputError, match="at least 2"):
-        views.select_views(model, {})
-    with pytest.raises(ValueError, match="unknown views params"):
-        views.select_views(ring_model(), {"num_source": 3})
+        views.select_views(model, P())
+    with pytest.raises(KeyError, match="num_source"):  # a misspelt value: the schema refuses it
+        defaults(stage.DefaultViewsConfig, num_source=3)
+    with pytest.raises(KeyError, match="num_sources"):  # a missing one is not its default
+        views.select_views(ring_model(), {k: v for k, v in VIEWS.items() if k != "num_sources"})
     with pytest.raises(InputError, match="min must be < max"):
-        views.select_views(ring_model(), {}, meta_of(ring_model(), (np.ones(3), np.zeros(3))))
+        views.select_views(ring_model(), P(), meta_of(ring_model(), (np.ones(3), np.zeros(3))))
 
 
 # ------------------------------------------------------------------------------------------
@@ -212,8 +230,8 @@ def test_holdout_counts_are_spread_and_lists_are_exact():
 
 def test_held_out_views_are_neither_used_nor_sources():
     model = ring_model()
-    sel = views.select_views(model, {"holdout": 3})
-    held = views.held_out_of(sel)
+    sel = views.select_views(model, P(holdout=3))
+    held = held_out_of(sel)
     assert held.sum() == 3 and np.flatnonzero(held).tolist() == [2, 6, 10]
     assert not np.any(sel.used & held)
     assert sel.used.sum() == 12 - 3
@@ -221,36 +239,61 @@ def test_held_out_views_are_neither_used_nor_sources():
     assert not np.isin(srcs[srcs >= 0], np.flatnonzero(held)).any()
     assert not np.any(sel.sources[held] >= 0)  # no depth maps for them either
     # without a hold-out the selection is as before
-    base = views.select_views(model, {})
-    assert not views.held_out_of(base).any() and base.used.sum() == 12
+    base = views.select_views(model, P())
+    assert not held_out_of(base).any() and base.used.sum() == 12
     # a list subset naming a held-out view: held out wins
-    sel = views.select_views(model, {"holdout": ["v02"], "subset": ["v01", "v02", "v03"]})
+    sel = views.select_views(model, P(holdout=["v02"], subset=["v01", "v02", "v03"]))
     assert np.flatnonzero(sel.used).tolist() == [1, 3]
     # a count subset is chosen among the views that are not held out
-    sel = views.select_views(model, {"holdout": 2, "subset": 5})
-    assert sel.used.sum() == 5 and not np.any(sel.used & views.held_out_of(sel))
+    sel = views.select_views(model, P(holdout=2, subset=5))
+    assert sel.used.sum() == 5 and not np.any(sel.used & held_out_of(sel))
 
 
 def test_held_out_of_an_old_selection_is_none():
-    from tasks.artifacts import ViewSelection
+    from tasks.core.artifacts import ViewSelection
 
     sel = ViewSelection(names=["a", "b"], used=np.ones(2, bool))  # made before views.holdout
-    assert views.held_out_of(sel).tolist() == [False, False]
+    assert held_out_of(sel).tolist() == [False, False]
 
 
-def test_no_holdout_keeps_the_task_key():
-    """views.select's key without a hold-out is the key it had before views.holdout existed."""
-    from pipeline.graph import GraphBuilder
+def test_no_holdout_selects_as_before_and_holdout_is_declared():
+    """No hold-out (None, 0, "none", []) gives the selection views.holdout did not exist for;
+    views.holdout is a declared value of views.select, so each setting has its own key."""
+    model = ring_model()
+    old = views.select_views(model, P(holdout=None))
+    for none in (0, "none", []):
+        sel = views.select_views(model, P(holdout=none))
+        for f in ("used", "held_out", "sources", "scores", "depth_min_m", "depth_max_m"):
+            np.testing.assert_array_equal(getattr(sel, f), getattr(old, f))
 
     def plan(holdout):
-        g = GraphBuilder(config={})
-        sfm = g.task(lambda params: None, name="sfm.map", version="1")
-        meta = g.task(lambda params: None, name="ingest.summary", version="1")
-        g._outputs = {"sfm": {"model": sfm}, "ingest": {"meta": meta}}
-        cfg = dict(views.DEFAULT_PARAMS, subset="all", holdout=holdout)
-        return views.plan_views(cfg, g)["selection"]
+        g = GraphBuilder(
+            config={"views": {"impl": "tasks.sparse.views:plan_views", **VIEWS, "holdout": holdout}}
+        )
+        up = SimpleNamespace(  # the upstream stages' outputs, as typed fields
+            model=g.task(_dummy, params={"what": "model"}, label="sfm.map"),
+            meta=g.task(_dummy, params={"what": "meta"}, label="ingest.summary"),
+        )
+        g._outputs = {"sfm": up, "ingest": up}
+        return g.stage("views").selection
 
-    old = plan(None)
-    assert "holdout" not in old.params
-    assert plan(0).key == old.key and plan([]).key == old.key
-    assert plan(4).key != old.key and plan(4).params["holdout"] == 4
+    node = plan(None)
+    assert node.reads == tuple(f"views.{k}" for k in views.DEFAULT_PARAMS)
+    assert node.params["holdout"] is None and plan(4).params["holdout"] == 4
+    assert plan(4).key != node.key
+
+
+def test_none_selects_with_the_defaults():
+    """select_views(model, None): exactly the documented defaults (densify=pmvs calls it so)."""
+    model = ring_model()
+    a, b = views.select_views(model, None), views.select_views(model, P())
+    np.testing.assert_array_equal(a.sources, b.sources)
+    np.testing.assert_array_equal(a.depth_min_m, b.depth_min_m)
+
+
+from pipeline.taskdef import task  # noqa: E402
+
+
+@task("test.dummy", version="1")
+def _dummy(params):
+    return None

@@ -1,0 +1,151 @@
+"""What each stage hands the stages after it: one small frozen dataclass per stage.
+
+A planner returns its stage's output; a later planner asks for it with
+``g.stage("<stage>")`` and reads typed fields, never probes dict keys.  Every field holds
+graph nodes (:class:`pipeline.graph.Node`), not results: a node's artifact type is named in
+the field's comment.  Per-view nodes are ``{view name: Node}`` in the dataset's view order,
+so a view's identity travels as data (``Node.view`` holds it too); nothing is parsed out of
+a task label.  What a stage knows of the scene (ground truth or not, metric or not) is a
+field, so no stage has to guess it from another stage's internals.
+
+The flow (see ARCHITECTURE.md): dataset -> ingest -> sfm -> views -> densify / stereo /
+depth_camera -> fuse -> mesh -> texture / measure -> evaluate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from pipeline.graph import Node
+
+
+@dataclass(frozen=True)
+class ViewInput:
+    """One view as a dataset gives it: an image file or a render task (not both)."""
+
+    name: str
+    camera_group: str = "default"  # views of one group share intrinsics
+    path: str | None = None  # image file (folder datasets); content-hashed by ingest
+    render: Node | None = None  # RenderedView (synthetic scenes)
+
+
+@dataclass(frozen=True)
+class DatasetOutput:
+    """``dataset``: what the data is, before any reconstruction."""
+
+    meta: Node  # DatasetMeta (SceneModel for the built-in scene)
+    views: dict[str, ViewInput]  # by view name, dataset order
+    # True when the scene's geometry is known (ground-truth mesh and per-view depth): the
+    # built-in synthetic scenes.  Stages that can score themselves against it do so.
+    ground_truth: bool = False
+    # RenderedView by view: ground-truth depth, depth-camera frame, stereo partner
+    renders: dict[str, Node] = field(default_factory=dict)
+    depth_frames: dict[str, Node] = field(default_factory=dict)  # DepthFrame (rgbd folders)
+    stereo_pairs: dict[str, Node] = field(default_factory=dict)  # StereoPair by pair name
+
+    def depth_sources(self) -> dict[str, Node]:
+        """Views with a depth frame: the RGB-D frames, else the synthetic renders (their
+        simulated depth camera); empty when the dataset has none."""
+        return dict(self.depth_frames or self.renders)
+
+
+@dataclass(frozen=True)
+class IngestOutput:
+    """``ingest``: decoded, validated images."""
+
+    images: dict[str, Node]  # ImageArtifact by view name
+    meta: Node  # DatasetMeta updated with the decoded sizes and skipped files
+
+
+@dataclass(frozen=True)
+class SfmOutput:
+    """``sfm``: cameras and sparse points."""
+
+    features: dict[str, Node]  # Features by view name
+    matches: Node  # Matches
+    model: Node  # SparseModel
+    metrics: Node  # Metrics
+
+
+@dataclass(frozen=True)
+class ViewsOutput:
+    """``views``: the run's views and each reference view's source views."""
+
+    selection: Node  # ViewSelection
+
+
+@dataclass(frozen=True)
+class DensifyOutput:
+    """``densify``: per-view depth maps (plane sweep) and / or a patch cloud (PMVS)."""
+
+    selection: Node  # ViewSelection the maps were computed for
+    depth_maps: dict[str, Node] = field(default_factory=dict)  # filtered DepthMap by view
+    raw_depth_maps: dict[str, Node] = field(default_factory=dict)  # before the filter
+    patches: dict[str, Node] = field(default_factory=dict)  # per-view patch clouds (PMVS)
+    cloud: Node | None = None  # PointCloud of patches (PMVS); None for depth maps
+    metrics: Node | None = None  # Metrics against ground truth, where there is some
+
+
+@dataclass(frozen=True)
+class DepthCameraOutput:
+    """``depth_camera``: depth-camera frames filtered, registered and in the model frame."""
+
+    filtered: dict[str, Node]  # DepthFrame by view (filtered)
+    registrations: dict[str, Node]  # FrameRegistration by view
+    scale: Node  # Metrics-like scale result (metres per model unit)
+    frames: dict[str, Node]  # DepthMap in the model frame, by view
+    metric: bool  # True: frames in metres in the dataset's frame (no SfM configured)
+    metrics: Node | None = None  # Metrics against ground truth (built-in scene)
+
+
+@dataclass(frozen=True)
+class StereoOutput:
+    """``stereo``: depth from rectified stereo pairs."""
+
+    depths: dict[str, Node]  # StereoDepth by view (or pair) name
+    metrics: Node  # Metrics (bad1, coverage) where ground truth exists
+    cloud_metrics: Node | None = None  # Metrics of the stereo clouds per object (built-in)
+
+
+@dataclass(frozen=True)
+class FuseOutput:
+    """``fuse``: one point cloud (or, for TSDF, a surface)."""
+
+    cloud: Node | None = None  # PointCloud (fuse=depth, fuse=hybrid)
+    metrics: Node | None = None  # Metrics against ground truth
+    mvs_cloud: Node | None = None  # PointCloud of MVS alone (fuse=hybrid)
+    surface: Node | None = None  # TSDF surface (fuse=tsdf)
+    chunks: list[Node] = field(default_factory=list)  # chained TSDF states (fuse=tsdf)
+
+
+@dataclass(frozen=True)
+class MeshOutput:
+    """``mesh``: a cleaned, outward-oriented triangle mesh."""
+
+    mesh: Node  # TriangleMesh
+    metrics: Node | None = None  # Metrics against ground truth
+    views: Node | None = None  # MeshViews (shaded pictures for the report)
+
+
+@dataclass(frozen=True)
+class TextureOutput:
+    """``texture``: the textured mesh."""
+
+    textured: Node  # TexturedMesh
+    metrics: Node | None = None  # Metrics (seams, coverage)
+
+
+@dataclass(frozen=True)
+class MeasureOutput:
+    """``measure``: objects, dimensions, area, volume."""
+
+    measurements: Node  # Measurements
+    metrics: Node | None = None  # Metrics against ground-truth objects
+
+
+@dataclass(frozen=True)
+class EvaluateOutput:
+    """``evaluate``: held-out views rendered and scored."""
+
+    views: dict[str, Node]  # HeldoutView by view name
+    metrics: Node  # Metrics (heldout.*)

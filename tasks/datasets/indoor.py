@@ -1,0 +1,844 @@
+"""The built-in ``indoor`` scene: a textured room, a table, four objects of known size.
+
+Reads: nothing but its ``params`` (see :data:`DEFAULT_PARAMS`); the textures come from
+scikit-image's bundled sample images (no download) and seeded noise.
+Writes: a :class:`SceneModel` (the dataset metadata with ground truth, plus everything needed
+to render) from :func:`build_indoor_scene` (task ``dataset.scene``, reads
+:data:`BUILD_KEYS`), and one :class:`RenderedView` per view (task ``dataset.render[<view>]``,
+reads :data:`~tasks.datasets.render.RENDER_KEYS`) from
+:func:`tasks.datasets.render.render_view`: left/colour image, its rectified stereo partner,
+ground-truth z-depth and object ids, and a simulated 320x240 depth-camera frame.
+:func:`scene_mesh_ply_bytes`, :func:`write_gt_mesh_ply` and :func:`gt_objects_json` give the
+ground truth for export.  The planner's :class:`~tasks.core.outputs.DatasetOutput` has
+``ground_truth=True``.
+
+Hand-written here: the scene layout and tessellation (box, cylinder, UV sphere, with
+per-corner texture coordinates and shading normals), the procedural textures and the
+ground-truth PLY writer (double coordinates and a per-face ``object_id``, which
+:func:`tasks.io.ply.write_ply` does not write).  The renderer (texture sampling, shading,
+supersampling, the depth-camera noise model; open3d ray casting) is
+:mod:`tasks.datasets.render`.  From libraries: image resizing (OpenCV), the sample images
+(scikit-image).
+
+World frame (metres, z up): the origin is the centre of the floor, directly below the centre
+of the table top; the room spans x, y in [-2.5, 2.5], z in [0, 2.6]; the table top is at
+z = 0.75 (``SceneModel.table_top_z_m``).  Cameras and pixels follow :mod:`tasks.core.geometry`:
+``cam_from_world`` (3, 4), OpenCV pixel centres, ``k_to_colmap`` before open3d's
+``create_rays_pinhole``, depth is z-depth.
+
+Cameras: ``n_views`` colour cameras on a circle of radius ``orbit_radius_m`` around the table
+centre, ``orbit_height_m`` (+- ``orbit_height_variation_m``, a smooth sinusoid) above the table
+top, all looking at the point ``look_at_height_m`` above the table-top centre, image up = world
++z.  The stereo partner of view i has the same K and rotation; its centre is shifted by
+``stereo_baseline_m`` along the left camera's +x axis, so ``t_right = t - (b, 0, 0)`` and a
+point at z-depth z seen at column u in the left image is at column ``u - fx * b / z`` in the
+right one.  The depth camera has the pose of the colour camera and ``K_depth`` = K scaled by
+``depth_scale`` (0.5) about the pixel *corners*: ``fx_d = s fx``, ``cx_d = s (cx + 0.5) - 0.5``;
+for 640x480 with cx = 319.5 this gives 320x240 with cx_d = 159.5 = (320 - 1) / 2.
+
+Objects on the table top (z = 0.75), axis-aligned, apart from each other: a box 0.30 x 0.20 x
+0.15 m, a cylinder r 0.06 m h 0.20 m (128 segments), a sphere r 0.08 m touching the table
+(UV sphere, 160 x 80: mesh area / volume 0.03 % / 0.06 % below the analytic values) and a
+matte uniform light-grey block 0.12 x 0.10 x 0.08 m (``textureless``).  ``gt_objects`` holds
+per object ``name``, ``dims_m`` (axis-aligned extents), analytic ``area_m2`` / ``volume_m3``,
+``center_m`` (bounding-box centre), ``textureless`` and the mesh-measured ``mesh_area_m2`` /
+``mesh_volume_m3`` / ``mesh_dims_m``.  ``scene_extent_m`` is the diagonal of the bounding box
+of the table (floor to table top) and the objects, the reconstructable region, which is also
+``roi_min`` / ``roi_max``: x [-0.5, 0.5], y [-0.35, 0.35], z [0, 0.95], 1.547 m.
+
+Textures (S = ``texture_size`` texels square, uint8 sRGB): every surface gets its own image,
+stretched once over it (no repetition, so no repeated features): floor 4.9 mm texels, walls
+4.9 x 2.5 mm, table top 1.0 x 0.7 mm, object faces 0.3-1 mm (at 1024).  The images are
+scikit-image samples (gravel, moon, brick, rocket, motorcycle, camera/coins/grass/page,
+immunohistochemistry, astronaut, coffee, chelsea) or procedural wood, each modulated by
+seeded multi-octave noise for unique fine detail; the block is a constant grey.  Against
+aliasing, textures are sampled trilinearly from mip-maps (area-based level of detail per
+sample) and colour images are rendered at ``supersample`` x and box-downsampled.
+
+Shading is Lambertian and view-independent (albedo from the texture, in linear light; ambient
++ one directional fill light + one point light with ray-traced hard shadows), so a surface
+point has the same colour in every view up to texture filtering.  Colours are sRGB uint8.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.artifacts import empty as _empty
+from pipeline.taskdef import defaults, schema, task
+from tasks.core.artifacts import DatasetMeta, RenderedView
+from tasks.core.geometry import intrinsics, look_at
+from tasks.core.outputs import DatasetOutput, ViewInput
+from tasks.datasets.render import RENDER_KEYS, check_render_params, render_view, scale_k
+
+log = logging.getLogger(__name__)
+
+# Scene and rendering options with their defaults.  Build keys (BUILD_KEYS) shape the
+# SceneModel; render keys (RENDER_KEYS, tasks.datasets.render) are read by render_view only
+# (the scene stays the same when they change).
+DEFAULT_PARAMS: dict = {
+    # --- build ---
+    "seed": 0,  # int: textures' noise, depth-camera noise (per view: seed, index)
+    "n_views": 24,
+    "width": 640,  # colour image size, pixels
+    "height": 480,
+    "fx": 525.0,  # pixels
+    "fy": 525.0,
+    "cx": None,  # None: image centre (W - 1) / 2 in our convention
+    "cy": None,  # None: (H - 1) / 2
+    "orbit_radius_m": 1.0,  # horizontal distance of the cameras from the table centre
+    "orbit_height_m": 0.5,  # camera height above the table top
+    "orbit_height_variation_m": 0.05,  # amplitude of the sinusoidal height variation
+    "orbit_phase_deg": 20.0,  # azimuth of view 0 (degrees, from +x towards +y)
+    "look_at_height_m": 0.05,  # the cameras look at this point above the table-top centre
+    "stereo_baseline_m": 0.10,
+    "depth_scale": 0.5,  # depth-camera resolution / colour resolution (640x480 -> 320x240)
+    "texture_size": 1024,  # S: every texture is S x S texels
+    "sphere_segments": 160,  # longitude segments (latitude rings: half of it)
+    "cylinder_segments": 128,
+    # --- render ---
+    "supersample": 2,  # colour images are rendered at this factor and box-downsampled
+    "shadows": True,  # ray-traced hard shadows of the point light
+    "lod_bias": 0.0,  # added to the mip level (log2 of texels per sample)
+    "depth_noise_k": 0.0015,  # depth-camera sigma = depth_noise_min_m + depth_noise_k * z^2
+    "depth_noise_min_m": 0.0005,
+    "depth_max_angle_deg": 75.0,  # holes where normal vs viewing ray exceeds this
+    "depth_dropout": 0.015,  # fraction of random missing depth-camera pixels
+    "depth_min_m": 0.2,  # depth-camera working range; outside: 0 (missing)
+    "depth_max_m": 6.0,
+}
+
+BUILD_KEYS = (
+    "seed",
+    "n_views",
+    "width",
+    "height",
+    "fx",
+    "fy",
+    "cx",
+    "cy",
+    "orbit_radius_m",
+    "orbit_height_m",
+    "orbit_height_variation_m",
+    "orbit_phase_deg",
+    "look_at_height_m",
+    "stereo_baseline_m",
+    "depth_scale",
+    "texture_size",
+    "sphere_segments",
+    "cylinder_segments",
+)
+
+ROOM_SIZE_M = (5.0, 5.0, 2.6)
+TABLE_TOP_Z_M = 0.75
+TABLE_SIZE_M = (1.0, 0.7, 0.04)  # top slab x, y, thickness
+TABLE_LEG_M = 0.05  # square legs, side length
+TABLE_LEG_INSET_M = 0.05  # from the slab's edges to the leg's outer faces
+
+# name, shape, size (box: dims; cylinder: radius, height; sphere: radius), xy centre on the
+# table, material, textureless
+OBJECTS = (
+    ("box", "box", (0.30, 0.20, 0.15), (-0.17, 0.09), "box", False),
+    ("cylinder", "cylinder", (0.06, 0.20), (0.16, 0.12), "cylinder", False),
+    ("sphere", "sphere", (0.08,), (0.10, -0.14), "sphere", False),
+    ("block", "box", (0.12, 0.10, 0.08), (-0.30, -0.20), "block", True),
+)
+
+MATERIALS = (
+    "floor",
+    "ceiling",
+    "wall_north",  # y = +2.5
+    "wall_east",  # x = +2.5
+    "wall_south",  # y = -2.5
+    "wall_west",  # x = -2.5
+    "table_top",
+    "table_wood",
+    "box",
+    "cylinder",
+    "sphere",
+    "block",
+)
+
+LIGHTS: dict = {
+    "ambient": 0.28,  # irradiance added everywhere (linear units)
+    "directional": [{"direction_to_light": [-0.35, 0.5, 0.8], "irradiance": 0.22}],
+    "point": [{"position_m": [0.6, -0.5, 2.3], "intensity": 1.5, "shadows": True}],
+}
+
+
+@dataclass
+class SceneModel(DatasetMeta, stored_as="indoor_scene"):
+    """The indoor scene: dataset metadata and ground truth plus what rendering needs.
+
+    The render mesh is the ground-truth mesh ``gt_vertices`` (V, 3) float64 m /
+    ``gt_faces`` (F, 3) int32 (outward-facing triangles; the room's faces point inwards);
+    ``gt_face_object`` (F,) int16 indexes ``gt_objects`` (-1: room and table).
+    """
+
+    face_material: np.ndarray = _empty(0, dtype=np.int16)  # (F,) index into textures
+    face_uv: np.ndarray = _empty(0, 3, 2, dtype=np.float32)  # (F, 3, 2) per-corner (u, v)
+    # in [0, 1]: u along texture columns, v along rows; texel (c, r) has its centre at
+    # ((c + 0.5) / S, (r + 0.5) / S)
+    face_normals: np.ndarray = _empty(0, 3, 3, dtype=np.float32)  # (F, 3, 3) per-corner unit
+    # shading normals, world frame (smooth on the sphere and the cylinder's side)
+    textures: np.ndarray = _empty(0, 0, 0, 3, dtype=np.uint8)  # (T, S, S, 3) sRGB albedo
+    material_names: list = field(default_factory=list)  # [T]
+    lights: dict = field(default_factory=dict)  # see LIGHTS; linear-light units
+    K_depth: np.ndarray = _empty(3, 3)  # (3, 3) depth camera, our convention
+    depth_width: int = 0  # pixels
+    depth_height: int = 0
+    stereo_baseline_m: float = 0.10
+    room_size_m: list = field(default_factory=list)  # [x, y, z]
+    table_top_z_m: float = TABLE_TOP_Z_M
+    seed: int = 0
+    build_params: dict = field(default_factory=dict)  # the resolved build parameters
+
+
+# ----------------------------------------------------------------------------- params
+
+
+def check_build_params(params) -> dict:
+    """The :data:`BUILD_KEYS` of ``params``, checked (ValueError naming the value); ints as int."""
+    out = {k: params[k] for k in BUILD_KEYS}
+    for key in ("seed", "n_views", "width", "height", "texture_size"):
+        if not isinstance(out[key], (int, np.integer)) or isinstance(out[key], bool):
+            raise ValueError(f"{key}={out[key]!r} but expected an int")
+        out[key] = int(out[key])
+    for key, lo in (("n_views", 1), ("width", 8), ("height", 8)):
+        if out[key] < lo:
+            raise ValueError(f"{key}={out[key]} but expected >= {lo}")
+    s = out["texture_size"]
+    if s < 16 or s > 2048 or s & (s - 1):
+        raise ValueError(f"texture_size={s} but expected a power of two in [16, 2048]")
+    if out["sphere_segments"] < 16 or out["sphere_segments"] % 4:
+        raise ValueError(
+            f"sphere_segments={out['sphere_segments']} but expected a multiple of 4 >= 16"
+        )
+    if out["cylinder_segments"] < 16 or out["cylinder_segments"] % 4:
+        raise ValueError(
+            f"cylinder_segments={out['cylinder_segments']} but expected a multiple of 4 >= 16"
+        )
+    if not 0.0 < float(out["depth_scale"]) <= 1.0:
+        raise ValueError(f"depth_scale={out['depth_scale']} but expected in (0, 1]")
+    if float(out["orbit_radius_m"]) <= 0.3 or float(out["orbit_radius_m"]) > 2.2:
+        raise ValueError(f"orbit_radius_m={out['orbit_radius_m']} but expected in (0.3, 2.2]")
+    return out
+
+
+def resolve_params(overrides: dict | None = None) -> dict:
+    """Every value of the scene (the config's defaults with ``overrides``), checked: the
+    params to call :func:`build_indoor_scene` and :func:`render_view` with directly (tests,
+    notebooks, benchmarks).  Unknown names raise ValueError."""
+    try:
+        out = defaults(IndoorDatasetConfig, **(overrides or {}))
+    except KeyError as exc:
+        raise ValueError(f"unknown indoor-scene params: {exc.args[0]}") from None
+    return {**out, **check_build_params(out), **check_render_params(out)}
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+class _MeshBuilder:
+    """Accumulates triangle parts with per-corner uv / normals and per-face labels."""
+
+    def __init__(self) -> None:
+        self.verts: list[np.ndarray] = []
+        self.faces: list[np.ndarray] = []
+        self.uv: list[np.ndarray] = []
+        self.normals: list[np.ndarray] = []
+        self.material: list[np.ndarray] = []
+        self.obj: list[np.ndarray] = []
+        self.n_verts = 0
+
+    def add(self, verts, faces, uv, normals, material, obj) -> None:
+        faces = np.asarray(faces, np.int64)
+        n = faces.shape[0]
+        self.verts.append(np.asarray(verts, np.float64))
+        self.faces.append(faces + self.n_verts)
+        self.uv.append(np.asarray(uv, np.float32).reshape(n, 3, 2))
+        self.normals.append(np.asarray(normals, np.float32).reshape(n, 3, 3))
+        self.material.append(np.broadcast_to(np.asarray(material, np.int16), (n,)))
+        self.obj.append(np.full(n, obj, np.int16))
+        self.n_verts += len(verts)
+
+    def arrays(self):
+        return (
+            np.concatenate(self.verts),
+            np.concatenate(self.faces).astype(np.int32),
+            np.concatenate(self.uv),
+            np.concatenate(self.normals),
+            np.concatenate(self.material).astype(np.int16),
+            np.concatenate(self.obj),
+        )
+
+
+# Box faces: outward normal, in-plane "right" and "up" axes with right x up = normal.
+_BOX_FACES = (
+    ((1, 0, 0), (0, 1, 0), (0, 0, 1)),  # +x
+    ((-1, 0, 0), (0, -1, 0), (0, 0, 1)),  # -x
+    ((0, 1, 0), (-1, 0, 0), (0, 0, 1)),  # +y
+    ((0, -1, 0), (1, 0, 0), (0, 0, 1)),  # -y
+    ((0, 0, 1), (1, 0, 0), (0, 1, 0)),  # +z
+    ((0, 0, -1), (1, 0, 0), (0, -1, 0)),  # -z
+)
+
+
+def _box(lo, hi, materials, uv_rects, inward=False):
+    """Closed box [lo, hi] (8 shared vertices, 12 triangles).
+
+    ``materials``: 6 ids and ``uv_rects``: 6 (u0, v0, u1, v1), in the order of
+    ``_BOX_FACES`` (+x, -x, +y, -y, +z, -z).  Each face's texture appears upright and
+    unmirrored seen from the side its normal points to; ``inward=True`` turns the box inside
+    out (a room).
+    """
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    centre, half = (lo + hi) / 2, (hi - lo) / 2
+    bits = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)])
+    verts = np.where(bits == 1, hi, lo)
+    faces, uvs, normals = [], [], []
+    for (n, r, w), (u0, v0, u1, v1) in zip(_BOX_FACES, uv_rects, strict=True):
+        n, r, w = (np.asarray(a, np.float64) for a in (n, r, w))
+        if inward:
+            n, r = -n, -r  # seen from inside: normal flips, "right" mirrors
+        corners, cuv = [], []
+        for sr, sw in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+            p = centre + (-n if inward else n) * half + (sr * r + sw * w) * half
+            b = (p > centre).astype(int)
+            corners.append(int(b[0] + 2 * b[1] + 4 * b[2]))
+            cuv.append((u0 + (u1 - u0) * (sr + 1) / 2, v0 + (v1 - v0) * (1 - sw) / 2))
+        for tri in ((0, 1, 2), (0, 2, 3)):
+            faces.append([corners[k] for k in tri])
+            uvs.append([cuv[k] for k in tri])
+            normals.append([n, n, n])
+    return verts, np.array(faces), np.array(uvs), np.array(normals), np.asarray(materials)
+
+
+def _box_materials(mat, uv_rect=(0.0, 0.0, 1.0, 1.0)):
+    return [mat] * 6, [uv_rect] * 6
+
+
+def _atlas_3x2():
+    """Six face rectangles: a 3 x 2 grid over the texture."""
+    return [(c / 3, r / 2, (c + 1) / 3, (r + 1) / 2) for r in range(2) for c in range(3)]
+
+
+def _cylinder(centre_xy, z0, radius, height, n):
+    """Closed cylinder, axis +z from z0; side in v [0, 0.8] of the texture, caps below."""
+    th = 2 * np.pi * np.arange(n) / n
+    ring = np.stack([np.cos(th), np.sin(th)], 1) * radius + np.asarray(centre_xy)
+    bottom = np.hstack([ring, np.full((n, 1), z0)])
+    top = np.hstack([ring, np.full((n, 1), z0 + height)])
+    cb, ct = 2 * n, 2 * n + 1
+    verts = np.vstack([bottom, top, [[*centre_xy, z0]], [[*centre_xy, z0 + height]]])
+    j = np.arange(n)
+    j1 = (j + 1) % n
+    radial = np.hstack([np.stack([np.cos(th), np.sin(th)], 1), np.zeros((n, 1))])
+    up = np.array([0.0, 0.0, 1.0])
+    u_a, u_b = j / n, (j + 1) / n  # unmirrored seen from outside
+    faces = np.concatenate(
+        [
+            np.stack([j, j1, n + j1], 1),
+            np.stack([j, n + j1, n + j], 1),
+            np.stack([np.full(n, ct), n + j, n + j1], 1),
+            np.stack([np.full(n, cb), j1, j], 1),
+        ]
+    )
+    side_v0, side_v1 = 0.8, 0.0  # bottom of the side at v = 0.8, top at v = 0
+    uv_side1 = np.stack(
+        [
+            np.stack([u_a, np.full(n, side_v0)], 1),
+            np.stack([u_b, np.full(n, side_v0)], 1),
+            np.stack([u_b, np.full(n, side_v1)], 1),
+        ],
+        1,
+    )
+    uv_side2 = np.stack(
+        [
+            np.stack([u_a, np.full(n, side_v0)], 1),
+            np.stack([u_b, np.full(n, side_v1)], 1),
+            np.stack([u_a, np.full(n, side_v1)], 1),
+        ],
+        1,
+    )
+
+    def cap_uv(k, u_off, mirror):
+        c, s = np.cos(th[k]), np.sin(th[k])
+        return np.stack([u_off + 0.1 + 0.1 * (-c if mirror else c), 0.9 - 0.1 * s], -1)
+
+    centre_top = np.broadcast_to([0.1 + 0.0, 0.9], (n, 2))
+    centre_bot = np.broadcast_to([0.3 + 0.0, 0.9], (n, 2))
+    uv_top = np.stack([centre_top, cap_uv(j, 0.0, False), cap_uv(j1, 0.0, False)], 1)
+    uv_bot = np.stack([centre_bot, cap_uv(j1, 0.2, True), cap_uv(j, 0.2, True)], 1)
+    uv = np.concatenate([uv_side1, uv_side2, uv_top, uv_bot])
+    n_side1 = np.stack([radial[j], radial[j1], radial[j1]], 1)
+    n_side2 = np.stack([radial[j], radial[j1], radial[j]], 1)
+    n_top = np.broadcast_to(up, (n, 3, 3))
+    normals = np.concatenate([n_side1, n_side2, n_top, -n_top])
+    return verts, faces, uv, normals
+
+
+def _sphere(centre, radius, n_lon):
+    """Closed UV sphere: poles on the z axis, ``n_lon // 2`` latitude bands, equirect. uv."""
+    m = n_lon // 2
+    centre = np.asarray(centre, np.float64)
+    th = 2 * np.pi * np.arange(n_lon) / n_lon
+    ph = np.pi * np.arange(1, m) / m
+    dirs = np.concatenate(
+        [
+            [[0.0, 0.0, 1.0]],
+            np.stack(
+                [
+                    np.outer(np.sin(ph), np.cos(th)).ravel(),
+                    np.outer(np.sin(ph), np.sin(th)).ravel(),
+                    np.repeat(np.cos(ph), n_lon),
+                ],
+                1,
+            ),
+            [[0.0, 0.0, -1.0]],
+        ]
+    )
+    verts = centre + radius * dirs
+    south = len(dirs) - 1
+    j = np.arange(n_lon)
+    j1 = (j + 1) % n_lon
+    u_a, u_b = j / n_lon, (j + 1) / n_lon  # unmirrored seen from outside
+    faces, uv = [], []
+    # north cap
+    faces.append(np.stack([np.zeros(n_lon, int), 1 + j, 1 + j1], 1))
+    uv.append(
+        np.stack(
+            [
+                np.stack([(u_a + u_b) / 2, np.zeros(n_lon)], 1),
+                np.stack([u_a, np.full(n_lon, 1 / m)], 1),
+                np.stack([u_b, np.full(n_lon, 1 / m)], 1),
+            ],
+            1,
+        )
+    )
+    for i in range(m - 2):
+        up0, up1 = 1 + i * n_lon + j, 1 + i * n_lon + j1
+        lo0, lo1 = up0 + n_lon, up1 + n_lon
+        va, vb = np.full(n_lon, (i + 1) / m), np.full(n_lon, (i + 2) / m)
+        faces.append(np.stack([up0, lo0, lo1], 1))
+        uv.append(
+            np.stack([np.stack([u_a, va], 1), np.stack([u_a, vb], 1), np.stack([u_b, vb], 1)], 1)
+        )
+        faces.append(np.stack([up0, lo1, up1], 1))
+        uv.append(
+            np.stack([np.stack([u_a, va], 1), np.stack([u_b, vb], 1), np.stack([u_b, va], 1)], 1)
+        )
+    last = 1 + (m - 2) * n_lon
+    faces.append(np.stack([np.full(n_lon, south), last + j1, last + j], 1))
+    uv.append(
+        np.stack(
+            [
+                np.stack([(u_a + u_b) / 2, np.ones(n_lon)], 1),
+                np.stack([u_b, np.full(n_lon, (m - 1) / m)], 1),
+                np.stack([u_a, np.full(n_lon, (m - 1) / m)], 1),
+            ],
+            1,
+        )
+    )
+    faces = np.concatenate(faces)
+    return verts, faces, np.concatenate(uv), dirs[faces]
+
+
+def mesh_area_volume(vertices: np.ndarray, faces: np.ndarray) -> tuple[float, float]:
+    """Surface area (m^2) and signed enclosed volume (m^3, divergence theorem) of a mesh."""
+    a, b, c = (np.asarray(vertices, np.float64)[faces[:, k]] for k in range(3))
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
+    volume = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0
+    return float(area), float(volume)
+
+
+# ----------------------------------------------------------------------------- textures
+
+
+def _resize(img: np.ndarray, size: int) -> np.ndarray:
+    import cv2
+
+    h, w = img.shape[:2]
+    interp = cv2.INTER_AREA if size < min(h, w) else cv2.INTER_CUBIC
+    return np.clip(cv2.resize(img, (size, size), interpolation=interp), 0.0, 1.0)
+
+
+def _fractal_noise(rng: np.random.Generator, size: int, min_cells: int = 4) -> np.ndarray:
+    """(S, S) float32 multi-octave value noise, zero mean, unit std, 1/f^0.5 amplitudes."""
+    import cv2
+
+    out = np.zeros((size, size), np.float32)
+    cells = min_cells
+    while cells <= size // 2:
+        grid = rng.standard_normal((cells, cells)).astype(np.float32)
+        out += cv2.resize(grid, (size, size), interpolation=cv2.INTER_CUBIC) * cells**-0.5
+        cells *= 2
+    out -= out.mean()
+    return out / max(float(out.std()), 1e-6)
+
+
+def _smooth_noise(rng: np.random.Generator, size: int, cells: int, channels: int = 1):
+    import cv2
+
+    grid = rng.standard_normal((cells, cells, channels)).astype(np.float32)
+    out = cv2.resize(grid, (size, size), interpolation=cv2.INTER_CUBIC)
+    return out.reshape(size, size, channels)
+
+
+def _gray(img) -> np.ndarray:
+    img = np.asarray(img, np.float32) / 255.0
+    return img if img.ndim == 2 else img[..., :3].mean(-1)
+
+
+def _wood(rng: np.random.Generator, size: int) -> np.ndarray:
+    """Procedural dark wood grain, (S, S, 3) float sRGB in [0, 1]."""
+    y, x = np.mgrid[0:size, 0:size].astype(np.float32) / size
+    warp = _smooth_noise(rng, size, 6)[..., 0]
+    rings = 0.5 + 0.5 * np.sin(2 * np.pi * (14 * x + 1.5 * warp + 0.3 * y))
+    t = (0.55 * rings + 0.45 * (0.5 + 0.18 * _fractal_noise(rng, size)))[..., None]
+    dark, light = np.array([0.22, 0.12, 0.06]), np.array([0.55, 0.35, 0.19])
+    return np.clip(dark + (light - dark) * t, 0.0, 1.0)
+
+
+def _make_textures(size: int, seed: int) -> np.ndarray:
+    """(T, S, S, 3) uint8 sRGB albedo textures in the order of ``MATERIALS``."""
+    from skimage import data
+
+    out = []
+    for k, name in enumerate(MATERIALS):
+        rng = np.random.default_rng([seed, 0, k])
+        if name == "floor":  # terrazzo-like: gravel stretched over the 5 m floor, beige
+            g = _resize(_gray(data.gravel()), size)
+            base = (0.30 + 0.65 * g)[..., None] * np.array([0.92, 0.80, 0.64])
+        elif name == "ceiling":
+            g = _resize(_gray(data.moon()), size)
+            base = (0.72 + 0.05 * (g - g.mean()) / max(float(g.std()), 1e-6))[..., None]
+            base = base * np.array([0.97, 0.96, 0.93])
+        elif name == "wall_north":  # brick, tiled twice horizontally so the 5 x 2.6 m wall
+            g = _gray(data.brick())  # gets roughly square bricks
+            base = _resize(np.hstack([g, g[:, ::-1]]), size)[..., None] * 1.25
+            base = base * np.array([0.80, 0.48, 0.36])
+        elif name == "wall_east":
+            base = _resize(np.asarray(data.rocket(), np.float32) / 255.0, size)
+        elif name == "wall_south":
+            base = _resize(np.asarray(data.stereo_motorcycle()[0], np.float32) / 255.0, size)
+        elif name == "wall_west":  # a 2 x 2 poster mosaic of grey sample images
+            tiles = [_gray(im) for im in (data.camera(), data.coins(), data.grass(), data.page())]
+            half = size // 2
+            g = np.vstack(
+                [
+                    np.hstack([_resize(tiles[0], half), _resize(tiles[1], half)]),
+                    np.hstack([_resize(tiles[2], half), _resize(tiles[3], half)]),
+                ]
+            )
+            base = (0.08 + 0.9 * g)[..., None] * np.array([0.78, 0.92, 0.85])
+        elif name == "table_top":  # granite-like
+            base = _resize(np.asarray(data.immunohistochemistry(), np.float32) / 255.0, size)
+        elif name == "table_wood":
+            base = _wood(rng, size)
+        elif name == "box":
+            base = _resize(np.asarray(data.astronaut(), np.float32) / 255.0, size)
+        elif name == "cylinder":
+            base = _resize(np.asarray(data.coffee(), np.float32) / 255.0, size)
+        elif name == "sphere":
+            base = _resize(np.asarray(data.chelsea(), np.float32) / 255.0, size)
+        elif name == "block":  # matte, uniform light grey: no texture at all
+            out.append(np.full((size, size, 3), 200, np.uint8))
+            continue
+        else:  # pragma: no cover - MATERIALS and this list are edited together
+            raise ValueError(f"no texture recipe for material {name!r}")
+        # unique fine detail on top of every textured material: luminance and colour noise
+        lum = _fractal_noise(rng, size)[..., None]
+        chroma = _smooth_noise(rng, size, 16, 3)
+        tex = np.asarray(base, np.float32) * (1.0 + 0.22 * lum) + 0.025 * chroma
+        out.append(np.round(np.clip(tex, 0.0, 1.0) * 255.0).astype(np.uint8))
+    return np.stack(out)
+
+
+# ----------------------------------------------------------------------------- build
+
+
+def _orbit_poses(p: dict) -> np.ndarray:
+    n = p["n_views"]
+    az = np.radians(p["orbit_phase_deg"]) + 2 * np.pi * np.arange(n) / n
+    z = TABLE_TOP_Z_M + p["orbit_height_m"] + p["orbit_height_variation_m"] * np.sin(2 * az)
+    r = p["orbit_radius_m"]
+    target = (0.0, 0.0, TABLE_TOP_Z_M + p["look_at_height_m"])
+    return np.stack(
+        [
+            look_at((r * math.cos(a), r * math.sin(a), zi), target)
+            for a, zi in zip(az, z, strict=True)
+        ]
+    )
+
+
+def build_indoor_scene(params: dict) -> SceneModel:
+    """Build the indoor scene: geometry, textures, lights, cameras, ground truth.
+
+    ``params``: a mapping with the :data:`BUILD_KEYS` (e.g. :func:`resolve_params`; nothing is
+    filled in, render keys are ignored).  Deterministic in ``params``.
+    """
+    p = check_build_params(params)
+    mb = _MeshBuilder()
+    mid = {name: k for k, name in enumerate(MATERIALS)}
+
+    # room: inward box; faces +x, -x, +y, -y, +z, -z -> east, west, north, south, ceiling, floor
+    hx, hy, hz = ROOM_SIZE_M[0] / 2, ROOM_SIZE_M[1] / 2, ROOM_SIZE_M[2]
+    room_mats = [mid[m] for m in ("wall_east", "wall_west", "wall_north", "wall_south")]
+    room_mats += [mid["ceiling"], mid["floor"]]
+    v, f, uv, nr, mat = _box((-hx, -hy, 0.0), (hx, hy, hz), room_mats, [(0, 0, 1, 1)] * 6, True)
+    mb.add(v, f, uv, nr, mat[np.repeat(np.arange(6), 2)], -1)
+
+    # table: slab + 4 legs
+    tx, ty, tt = TABLE_SIZE_M
+    mats = [mid["table_wood"]] * 6
+    mats[4] = mid["table_top"]
+    v, f, uv, nr, mat = _box(
+        (-tx / 2, -ty / 2, TABLE_TOP_Z_M - tt),
+        (tx / 2, ty / 2, TABLE_TOP_Z_M),
+        mats,
+        [(0, 0, 1, 1)] * 6,
+    )
+    mb.add(v, f, uv, nr, mat[np.repeat(np.arange(6), 2)], -1)
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            x1 = sx * (tx / 2 - TABLE_LEG_INSET_M)
+            y1 = sy * (ty / 2 - TABLE_LEG_INSET_M)
+            lo = (min(x1, x1 - sx * TABLE_LEG_M), min(y1, y1 - sy * TABLE_LEG_M), 0.0)
+            hi = (
+                max(x1, x1 - sx * TABLE_LEG_M),
+                max(y1, y1 - sy * TABLE_LEG_M),
+                TABLE_TOP_Z_M - tt,
+            )
+            mats, rects = _box_materials(mid["table_wood"])
+            v, f, uv, nr, mat = _box(lo, hi, mats, rects)
+            mb.add(v, f, uv, nr, mat[np.repeat(np.arange(6), 2)], -1)
+
+    gt_objects = []
+    for oi, (name, shape, size, (ox, oy), mat_name, textureless) in enumerate(OBJECTS):
+        z0 = TABLE_TOP_Z_M
+        m = mid[mat_name]
+        if shape == "box":
+            dims = np.asarray(size, np.float64)
+            lo = np.array([ox, oy, z0]) - np.array([dims[0] / 2, dims[1] / 2, 0.0])
+            v, f, uv, nr, mat = _box(lo, lo + dims, [m] * 6, _atlas_3x2())
+            area = 2 * (dims[0] * dims[1] + dims[1] * dims[2] + dims[0] * dims[2])
+            volume = float(np.prod(dims))
+            extra = {}
+        elif shape == "cylinder":
+            r, h = size
+            v, f, uv, nr = _cylinder((ox, oy), z0, r, h, p["cylinder_segments"])
+            dims = np.array([2 * r, 2 * r, h])
+            area, volume = 2 * np.pi * r * h + 2 * np.pi * r**2, np.pi * r**2 * h
+            extra = {"radius_m": r, "height_m": h}
+        else:
+            (r,) = size
+            v, f, uv, nr = _sphere((ox, oy, z0 + r), r, p["sphere_segments"])
+            dims = np.full(3, 2 * r)
+            area, volume = 4 * np.pi * r**2, 4 / 3 * np.pi * r**3
+            extra = {"radius_m": r}
+        mb.add(v, f, uv, nr, m, oi)
+        m_area, m_vol = mesh_area_volume(v, np.asarray(f))
+        bb_lo, bb_hi = v.min(0), v.max(0)
+        gt_objects.append(
+            {
+                "index": oi,
+                "name": name,
+                "shape": shape,
+                "dims_m": [float(d) for d in dims],
+                "area_m2": float(area),
+                "volume_m3": float(volume),
+                "center_m": [float(ox), float(oy), float(z0 + dims[2] / 2)],
+                "bottom_z_m": float(z0),
+                "textureless": bool(textureless),
+                "material": mat_name,
+                "mesh_area_m2": m_area,
+                "mesh_volume_m3": m_vol,
+                "mesh_dims_m": [float(d) for d in bb_hi - bb_lo],
+                "n_faces": int(len(f)),
+                **extra,
+            }
+        )
+
+    verts, faces, face_uv, face_normals, face_material, face_obj = mb.arrays()
+
+    # reconstructable region: table (floor to top) and objects
+    region = (
+        (face_obj >= 0) | (face_material == mid["table_top"]) | (face_material == mid["table_wood"])
+    )
+    used = np.unique(faces[region])
+    roi_lo, roi_hi = verts[used].min(0), verts[used].max(0)
+
+    W, H = p["width"], p["height"]
+    cx = (W - 1) / 2 if p["cx"] is None else float(p["cx"])
+    cy = (H - 1) / 2 if p["cy"] is None else float(p["cy"])
+    K = intrinsics(float(p["fx"]), float(p["fy"]), cx, cy)
+    s = float(p["depth_scale"])
+    K_depth = scale_k(K, s)
+    n = p["n_views"]
+    poses = _orbit_poses(p)
+
+    scene = SceneModel(
+        names=[f"view_{i:03d}" for i in range(n)],
+        width=[W] * n,
+        height=[H] * n,
+        camera_group=["default"] * n,
+        K=np.repeat(K[None], n, axis=0),
+        cam_from_world=poses,
+        calibration_fixed=True,
+        poses_known=True,
+        metric=True,
+        gt_vertices=verts,
+        gt_faces=faces,
+        gt_face_object=face_obj,
+        gt_objects=gt_objects,
+        scene_extent_m=float(np.linalg.norm(roi_hi - roi_lo)),
+        roi_min=[float(x) for x in roi_lo],
+        roi_max=[float(x) for x in roi_hi],
+        source="built-in indoor scene",
+        face_material=face_material,
+        face_uv=face_uv,
+        face_normals=face_normals,
+        textures=_make_textures(p["texture_size"], p["seed"]),
+        material_names=list(MATERIALS),
+        lights=_json_copy(LIGHTS),
+        K_depth=K_depth,
+        depth_width=int(round(W * s)),
+        depth_height=int(round(H * s)),
+        stereo_baseline_m=float(p["stereo_baseline_m"]),
+        room_size_m=list(ROOM_SIZE_M),
+        table_top_z_m=TABLE_TOP_Z_M,
+        seed=p["seed"],
+        build_params={k: p[k] for k in BUILD_KEYS},
+    )
+    log.info(
+        "indoor scene: %d views, %d vertices, %d faces, %d textures of %d px, extent %.3f m",
+        n,
+        len(verts),
+        len(faces),
+        len(MATERIALS),
+        p["texture_size"],
+        scene.scene_extent_m,
+    )
+    return scene
+
+
+def _json_copy(obj):
+    import json
+
+    return json.loads(json.dumps(obj))
+
+
+# ----------------------------------------------------------------------------- export
+
+
+def scene_mesh_ply_bytes(scene: SceneModel) -> bytes:
+    """The ground-truth mesh as binary little-endian PLY.
+
+    Vertices: double x, y, z (metres, world frame); faces: ``vertex_indices`` (uchar count,
+    int indices) and ``object_id`` (short, index into ``gt_objects``, -1 room and table).
+    """
+    verts = np.ascontiguousarray(scene.gt_vertices, dtype="<f8")
+    faces = np.asarray(scene.gt_faces)
+    if verts.ndim != 2 or verts.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"{verts.shape=} {faces.shape=} but expected (V, 3) and (F, 3)")
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment built-in indoor scene, metres, z up\n"
+        f"element vertex {len(verts)}\nproperty double x\nproperty double y\nproperty double z\n"
+        f"element face {len(faces)}\nproperty list uchar int vertex_indices\n"
+        "property short object_id\nend_header\n"
+    )
+    rec = np.zeros(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,)), ("o", "<i2")])
+    rec["n"] = 3
+    rec["i"] = faces
+    rec["o"] = np.asarray(scene.gt_face_object, np.int16)
+    buf = io.BytesIO()
+    buf.write(header.encode("ascii"))
+    buf.write(verts.tobytes())
+    buf.write(rec.tobytes())
+    return buf.getvalue()
+
+
+def write_gt_mesh_ply(scene: SceneModel, path) -> Path:
+    """Write :func:`scene_mesh_ply_bytes` to ``path``; returns the path."""
+    path = Path(path)
+    path.write_bytes(scene_mesh_ply_bytes(scene))
+    return path
+
+
+def gt_objects_json(scene: SceneModel) -> dict:
+    """Ground truth for export as JSON: objects, frame, table, cameras' region."""
+    return {
+        "source": scene.source,
+        "units": "m",
+        "frame": "world: z up, origin at the floor centre below the table-top centre",
+        "room_size_m": list(scene.room_size_m),
+        "table_top_z_m": float(scene.table_top_z_m),
+        "scene_extent_m": scene.scene_extent_m,
+        "scene_extent_definition": "diagonal of the bounding box of the table and objects",
+        "roi_min": scene.roi_min,
+        "roi_max": scene.roi_max,
+        "objects": _json_copy(scene.gt_objects),
+    }
+
+
+# ------------------------------------------------------------------------------------------
+# Stage wiring: config schema and planner (declarative; the engine runs the tasks)
+# ------------------------------------------------------------------------------------------
+
+VERSION = {"build": "1", "render": "1"}
+
+
+# ``dataset=indoor``: every key of DEFAULT_PARAMS (see its comments) is a config value.
+IndoorDatasetConfig = schema(
+    "IndoorDatasetConfig", "tasks.datasets.indoor:plan_indoor", DEFAULT_PARAMS
+)
+CONFIGS = {("dataset", "indoor"): IndoorDatasetConfig}
+
+
+@task("dataset.scene", version=VERSION["build"], reads=BUILD_KEYS)
+def _build_task(params) -> SceneModel:
+    return build_indoor_scene(params)
+
+
+@task("dataset.render", version=VERSION["render"], reads=RENDER_KEYS)
+def _render_task(params, scene: SceneModel) -> RenderedView:
+    return render_view(scene, params["index"], params)
+
+
+def export_ground_truth(scene: SceneModel, run_dir: Path) -> dict:
+    import json
+
+    out = Path(run_dir) / "ground_truth"
+    out.mkdir(parents=True, exist_ok=True)
+    write_gt_mesh_ply(scene, out / "scene.ply")
+    (out / "objects.json").write_text(json.dumps(gt_objects_json(scene), indent=2))
+    return {
+        "ground_truth_mesh": "ground_truth/scene.ply",
+        "ground_truth": "ground_truth/objects.json",
+    }
+
+
+def plan_indoor(cfg: dict, g) -> DatasetOutput:
+    """One scene task, then one render task per view."""
+    scene = g.task(_build_task, exports=export_ground_truth, describes="built-in indoor scene")
+    names = [f"view_{i:03d}" for i in range(int(cfg["n_views"]))]
+    renders = g.map(
+        _render_task,
+        {
+            name: {
+                "params": {"index": i},
+                "inputs": {"scene": scene},
+                "describes": f"indoor scene view {name}",
+            }
+            for i, name in enumerate(names)
+        },
+    )
+    views = {name: ViewInput(name=name, render=renders[name]) for name in names}
+    return DatasetOutput(meta=scene, views=views, ground_truth=True, renders=renders)

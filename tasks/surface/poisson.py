@@ -1,0 +1,102 @@
+"""Screened Poisson reconstruction (``mesh=poisson``) of an oriented cloud, trimmed where it
+is far from the points, cropped and cleaned (the method: :mod:`tasks.surface.mesh`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.artifacts import InputError, Progress
+from tasks.core.artifacts import PointCloud, SparseModel, TriangleMesh
+from tasks.core.o3d import import_open3d
+from tasks.surface.clean import finish_mesh, reference_from_cloud, roi_keep
+from tasks.surface.meshops import (
+    check_cloud,
+    colours_from_points,
+    compact,
+    keep_vertices,
+    local_spacing,
+    median_spacing,
+)
+from tasks.surface.normals import oriented_normals
+
+
+def poisson_mesh(
+    cloud: PointCloud,
+    params,
+    model: SparseModel | None = None,
+    roi=None,
+    progress: Progress = None,
+) -> TriangleMesh:
+    """Screened Poisson surface of an oriented cloud, trimmed, cropped, cleaned.
+
+    ``cloud``: model frame; ``model``: cameras for orienting normals (None: keep or estimate);
+    ``roi``: None or ``(roi_from_model (3, 4), lo, hi)`` (:func:`tasks.core.roi.roi_of`);
+    ``params``: the values of :data:`tasks.surface.mesh.POISSON_KEYS`.
+    """
+    from scipy.spatial import cKDTree
+
+    p = params
+    P = check_cloud(cloud, "poisson")
+    depth = int(p["depth"])
+    if not 4 <= depth <= 14:
+        raise InputError(f"mesh.depth={depth} but expected 4..14 (octree depth)")
+    N, notes = oriented_normals(cloud, model, p["orient_normals"], int(p["normal_knn"]), progress)
+    o3d = import_open3d()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    pcd.normals = o3d.utility.Vector3dVector(N)
+    if progress:
+        progress(f"screened Poisson, depth {depth}, {len(P)} points")
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            pcd,
+            depth=depth,
+            scale=float(p["scale"]),
+            linear_fit=bool(p["linear_fit"]),
+            n_threads=int(p["threads"]),
+            samples_per_node=float(p["samples_per_node"]),
+            point_weight=float(p["point_weight"]),
+        )
+    V = np.asarray(mesh.vertices, np.float64)
+    F = np.asarray(mesh.triangles, np.int64)
+    density = np.asarray(dens, np.float64)
+    notes.append(f"poisson depth {depth}: {len(F)} faces, {len(V)} vertices")
+    if len(F) == 0:
+        raise InputError(
+            f"mesh=poisson: Poisson returned an empty surface for {len(P)} points at depth "
+            f"{depth}; check the cloud's normals (mesh.orient_normals) or lower mesh.depth"
+        )
+    keep = np.ones(len(V), bool)
+    spacing = median_spacing(P)
+    max_dist = p["max_dist_spacing"]
+    if p["trim_spacing"] not in ("global", "local"):
+        raise InputError(f"mesh.trim_spacing={p['trim_spacing']!r}: use global or local")
+    if max_dist:
+        tree = cKDTree(P)
+        d, nearest = tree.query(V, k=1, workers=1)
+        unit = np.full(len(V), spacing)
+        if p["trim_spacing"] == "local":
+            unit = np.maximum(unit, local_spacing(P, int(p["trim_knn"]), tree)[nearest])
+        far = d > float(max_dist) * unit
+        keep &= ~far
+        notes.append(
+            f"trimmed {int(far.sum())} vertices farther than {float(max_dist):g} "
+            f"{p['trim_spacing']} spacings (median spacing {spacing:.4g}) from the points"
+        )
+    q = float(p["density_quantile"] or 0.0)
+    if q > 0:
+        if not 0 < q < 1:
+            raise InputError(f"mesh.density_quantile={q} but expected in [0, 1)")
+        thr = float(np.quantile(density, q))
+        low = density < thr
+        keep &= ~low
+        notes.append(f"trimmed {int(low.sum())} vertices below density quantile {q:g}")
+    inside = roi_keep(V, roi, p)
+    if not inside.all():
+        notes.append(f"cropped {int((~inside).sum())} vertices outside the region of interest")
+    keep &= inside
+    F = keep_vertices(F, keep)
+    V, F = compact(V, F)[:2]
+    C = colours_from_points(V, P, cloud.colors, int(p["color_knn"]))
+    return finish_mesh(
+        V, F, C, p, notes, "poisson", cloud.units, reference_from_cloud(P, N), progress
+    )

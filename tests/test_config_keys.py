@@ -1,0 +1,266 @@
+"""Every config value of every option of every stage, through the engine's key contract.
+
+For each option, a small real graph is planned (the built-in scene at 8 views, or a few
+views of ../shared/data), with the data-dependent parts (the view selection) computed once.
+Then each value of the option's schema is changed, one at a time, and the graph is planned
+again (dry run).  The tasks whose key changes must be exactly the tasks that declare the
+value (``@task(reads=...)``) and everything downstream of them; a value declared inert
+(``schema(inert=...)``) changes no key; and every value is declared by some task or inert.
+Together with :class:`pipeline.taskdef.Params` (a task reading an undeclared value fails),
+this is the guarantee that a user's value reaches the computation and enters its key.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import shutil
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_module
+from omegaconf import OmegaConf
+
+from pipeline.artifacts import InputError
+from pipeline.config import register, stage_schemas
+from pipeline.graph import GraphBuilder, PlanError, PlanIncomplete
+from pipeline.runner import run_graph
+from pipeline.store import Store
+from tests.conftest import DATA
+from tests.tasks.planning import other_value
+
+pytestmark = pytest.mark.slow
+
+# The built-in scene as the presets have it (24 views: fewer leave SfM without a model), one
+# view held out; only the view selection is computed, the rest is planned.
+SMALL_INDOOR = ["views.holdout=1"]
+# Each option is planned inside a real graph that uses it.
+BASES = {
+    "indoor": ["+experiment=indoor", *SMALL_INDOOR, "stereo=sgbm"],
+    "indoor_pmvs": ["+experiment=indoor_pmvs"],
+    "indoor_dense": ["+experiment=indoor_dense"],
+    "indoor_delaunay": ["+experiment=indoor", *SMALL_INDOOR, "mesh=delaunay"],
+    "indoor_bpa": ["+experiment=indoor", *SMALL_INDOOR, "mesh=bpa"],
+    "indoor_vertex": ["+experiment=indoor", *SMALL_INDOOR, "texture=vertex"],
+    "temple": ["+experiment=temple", "dataset.limit=10", "views.holdout=1"],
+    "redwood": ["+experiment=redwood_tsdf"],
+    "indoor_tsdf": ["dataset=indoor", "~sfm", "fuse=tsdf"],
+    "middlebury": [
+        "dataset=stereo",
+        f"dataset.path={DATA / 'middlebury_stereo'}",
+        "~sfm",
+        "stereo=sgbm",
+    ],
+}
+OPTION_BASE = {
+    ("dataset", "indoor"): "indoor",
+    ("dataset", "folder"): "temple",
+    ("dataset", "rgbd"): "redwood",
+    ("dataset", "stereo"): "middlebury",
+    ("ingest", "default"): "indoor",
+    ("sfm", "colmap"): "indoor",
+    ("sfm", "known_poses"): "temple",
+    ("views", "default"): "indoor",
+    ("densify", "planesweep"): "indoor",
+    ("densify", "pmvs"): "indoor_pmvs",
+    ("stereo", "sgbm"): "indoor",
+    ("depth_camera", "default"): "indoor",
+    ("fuse", "depth"): "indoor_dense",
+    ("fuse", "hybrid"): "indoor",
+    ("fuse", "tsdf"): "indoor_tsdf",
+    ("mesh", "poisson"): "indoor",
+    ("mesh", "delaunay"): "indoor_delaunay",
+    ("mesh", "bpa"): "indoor_bpa",
+    ("measure", "default"): "indoor",
+    ("texture", "mrf"): "indoor",
+    ("texture", "vertex"): "indoor_vertex",
+    ("evaluate", "heldout"): "indoor",
+}
+NEEDS_DATA = {
+    "temple": "temple_ring",
+    "redwood": "redwood_rgbd5",
+    "middlebury": "middlebury_stereo",
+}
+# Values whose change is not a plain +1 / x1.25 / not: another valid value of the option; a
+# dict sets several values of the section together (values that are only valid as a set).
+ALTERNATIVES = {
+    "dataset.extensions": [".png"],
+    "dataset.calibration": None,
+    "dataset.poses": None,
+    "dataset.camera_mode": "per_image",
+    "dataset.limit": 3,
+    "dataset.cx": 300.0,
+    "dataset.cy": 200.0,
+    "dataset.color_dir": "color",
+    "dataset.depth_dir": "depth_copy",  # the fixture's copy of the data has this folder too
+    "dataset.intrinsics": {
+        "intrinsics": None,
+        "fx": 525.0,
+        "fy": 525.0,
+        "cx": 319.5,
+        "cy": 239.5,
+    },
+    "dataset.fx": 500.0,
+    "dataset.fy": 500.0,
+    "dataset.trajectory": None,
+    "dataset.trajectory_format": "log",
+    "dataset.layout": "middlebury",
+    "dataset.focal_px": 100.0,
+    "dataset.baseline_m": 0.1,
+    "dataset.pairs": ["tsukuba"],
+    "ingest.max_size": 320,
+    "sfm.method": "sequential",
+    "sfm.camera_model": "PINHOLE",
+    "sfm.refine_intrinsics": True,
+    "views.subset": 20,
+    "densify.num_sources": 3,
+    "densify.patch_size": 7,
+    "evaluate.ssim_window": 9,
+    "views.holdout": 2,
+    "densify.propagation_distances": [1, 4],
+    "depth_camera.registration": "sfm",
+    "stereo.depth_range_m": [0.3, 3.0],
+    "stereo.mode": "sgbm",
+    "fuse.method": "colmap",
+    "fuse.voxel_size": 0.002,
+    "fuse.use_depth_camera": "true",
+    "fuse.use_stereo": "true",
+    "mesh.source": "densify",
+    "mesh.trim_spacing": "local",
+    "mesh.orient_normals": "keep",
+    "measure.plane_dist": 0.005,
+    "measure.base": "flat",
+    "measure.known_distance": {"a": [0, 0, 0], "b": [1, 0, 0], "metres": 0.5},
+    "measure.known_object": {"name_or_index": 0, "dimension": "length", "metres": 0.3},
+    "texture.empty_color": [0, 0, 0],
+}
+TOGETHER = {"dataset.intrinsics"}
+# Not a key ingredient by design: the data folder (its files' contents are; moving it keeps
+# every key, tests/test_e2e_data.py) and the planner's name.
+NOT_KEYED = {"impl", "path"}
+
+
+def _compose(overrides: list[str]) -> dict:
+    cfg = compose(config_name="config", overrides=overrides)
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def _descendants(g: GraphBuilder, labels: set[str]) -> set[str]:
+    children: dict[str, set[str]] = {}
+    for node in g.nodes.values():
+        for up in node.upstream():
+            children.setdefault(up.label, set()).add(node.label)
+    out, stack = set(labels), list(labels)
+    while stack:
+        for child in children.get(stack.pop(), ()):
+            if child not in out:
+                out.add(child)
+                stack.append(child)
+    return out
+
+
+def _plan(config: dict, store: Store, compute: bool) -> GraphBuilder:
+    holder = {}
+
+    def executor(nodes):
+        return run_graph(holder["g"], store, config["cluster"], nodes)
+
+    g = GraphBuilder(config=config, executor=executor if compute else None, store=store)
+    holder["g"] = g
+    try:
+        g.plan_all()
+    except PlanIncomplete:
+        pass  # dry run: planning stops where a result the plan depends on is not cached
+    return g
+
+
+@pytest.fixture(scope="module")
+def hydra_ctx():
+    register()
+    with initialize_config_module(config_module="conf", version_base="1.3"):
+        yield
+
+
+@pytest.fixture(scope="module")
+def planned(hydra_ctx, tmp_path_factory):
+    """base name -> (config, store, base graph); each base planned (and its selection
+    computed) once."""
+    cache = {}
+
+    def get(base: str):
+        if base not in cache:
+            if base in NEEDS_DATA and not (DATA / NEEDS_DATA[base]).is_dir():
+                pytest.skip(f"{DATA / NEEDS_DATA[base]} not present")
+            config = _compose(BASES[base])
+            if base == "redwood":  # a copy with a second depth folder, for dataset.depth_dir
+                data = tmp_path_factory.getbasetemp() / "redwood_rgbd5"
+                if not data.exists():
+                    shutil.copytree(DATA / "redwood_rgbd5", data)
+                    shutil.copytree(data / "depth", data / "depth_copy")
+                config["dataset"]["path"] = str(data)
+            config["cache"]["root"] = str(tmp_path_factory.getbasetemp() / "keys-cache")
+            store = Store(config["cache"]["root"])
+            cache[base] = (config, store, _plan(config, store, compute=True))
+        return cache[base]
+
+    return get
+
+
+@pytest.mark.parametrize(("group", "option"), sorted(OPTION_BASE))
+def test_each_value_changes_exactly_the_keys_of_the_tasks_that_declare_it(planned, group, option):
+    schema = stage_schemas()[(group, option)]
+    config, store, g0 = planned(OPTION_BASE[(group, option)])
+    assert config[group]["impl"] == dataclasses.fields(schema)[0].default, "wrong base"
+    base_keys = {n.label: n.key for n in g0.nodes.values()}
+    base_inputs = {n.label: sorted(u.label for u in n.upstream()) for n in g0.nodes.values()}
+    declared = {q for n in g0.nodes.values() for q in n.reads}
+    inert = set(getattr(schema, "__inert__", ()))
+    problems = []
+    for f in dataclasses.fields(schema):
+        if f.name in NOT_KEYED:
+            continue
+        q = f"{group}.{f.name}"
+        if f.name not in inert and q not in declared:
+            problems.append(f"{q}: no task declares it and it is not inert")
+            continue
+        altered = copy.deepcopy(config)
+        new = other_value(q, config[group][f.name], ALTERNATIVES)
+        together = new if q in TOGETHER else {f.name: new}
+        altered[group].update(together)
+        try:
+            g1 = _plan(altered, store, compute=False)
+        except (PlanError, InputError) as exc:
+            problems.append(f"{q}={new!r} refused while planning: {exc}")
+            continue
+        changed = {n.label for n in g1.nodes.values() if base_keys.get(n.label) != n.key}
+        qs = {f"{group}.{k}" for k in together}
+        declaring = {n.label for n in g1.nodes.values() if qs & set(n.reads)}
+        # A value that chooses which views exist (dataset.limit) reshapes the graph: a task
+        # whose set of inputs changed changes key too, as does what depends on it.
+        reshaped = {
+            n.label
+            for n in g1.nodes.values()
+            if n.label in base_inputs
+            and sorted(u.label for u in n.upstream()) != base_inputs[n.label]
+        }
+        expected = set() if f.name in inert else _descendants(g1, declaring | reshaped)
+        if f.name not in inert and not declaring:
+            problems.append(f"{q}: no task of the altered plan declares it")
+        elif changed != expected:
+            problems.append(
+                f"{q}: keys changed {sorted(changed - expected)[:5]} beyond the declaring "
+                f"tasks and theirs; expected but unchanged {sorted(expected - changed)[:5]}"
+            )
+    assert not problems, "\n".join(problems)
+
+
+def test_every_option_is_covered():
+    assert set(stage_schemas()) == set(OPTION_BASE)
+
+
+def test_bases_exist():
+    conf = Path(__file__).resolve().parents[1] / "conf" / "experiment"
+    for overrides in BASES.values():
+        for o in overrides:
+            if o.startswith("+experiment="):
+                assert (conf / f"{o.split('=', 1)[1]}.yaml").is_file(), o
