@@ -21,7 +21,7 @@ from pipeline.artifacts import InputError, Metrics
 from pipeline.explain import format_table, plan_table
 from pipeline.graph import GraphBuilder, PlanError, PlanIncomplete
 from pipeline.runner import TaskFailed, run_graph
-from pipeline.store import Store
+from pipeline.store import Store, StoreError
 
 log = logging.getLogger("pipeline")
 
@@ -129,7 +129,12 @@ def run(config: dict, run_dir: Path) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "error.log").unlink(missing_ok=True)  # from an earlier run in the same folder
     t0 = time.perf_counter()
-    store = Store(config["cache"]["root"])
+    try:
+        store = Store(config["cache"]["root"])
+    except (StoreError, OSError) as exc:
+        raise RunError(
+            f"cache.root={config['cache']['root']}: cannot use it as the cache ({exc})"
+        ) from exc
     cluster = config.get("cluster", {})
     dry = bool(config.get("dry_run"))
     holder: dict = {}

@@ -424,3 +424,10 @@ def test_two_classes_cannot_claim_one_stored_name():
         @dataclass
         class Nameless(A.Artifact):
             x: int = 0
+
+
+def test_a_cache_root_that_is_a_file_is_a_clear_error(tmp_path):
+    root = tmp_path / "not-a-folder"
+    root.write_text("x")
+    with pytest.raises(RunError, match="cache.root=.*is a file"):
+        run(toy.config(root), tmp_path / "r")
