@@ -198,3 +198,19 @@ def backproject_map(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray
     pose = np.asarray(cam_from_world, np.float64)
     R, t = np.ascontiguousarray(pose[:, :3]), pose[:, 3]
     return (pts_cam - t) @ R  # R^T (x - t)
+
+
+def project_uvz(K: np.ndarray, pose: np.ndarray, X: np.ndarray):
+    """(N,) u, v, z of (N, 3) world points in a camera (our pixel convention).
+
+    The same mapping as :func:`project` (for an upper-triangular ``K``), with the
+    principal point added after the division instead of dividing ``K @ x`` by z, so the two
+    differ in the last bits.  The texture stage (visibility, atlas, vertex colours) uses this
+    form so that its results stay bit-identical to those it was validated with.
+    """
+    Xc = X @ np.ascontiguousarray(pose[:, :3].T) + pose[:, 3]
+    z = Xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = (K[0, 0] * Xc[:, 0] + K[0, 1] * Xc[:, 1]) / z + K[0, 2]
+        v = K[1, 1] * Xc[:, 1] / z + K[1, 2]
+    return u, v, z

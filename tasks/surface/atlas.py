@@ -9,7 +9,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from pipeline.artifacts import InputError
-from tasks.surface.visibility import TextureView, bilinear, project_uvz
+from tasks.core.geometry import project_uvz
+from tasks.surface.visibility import TextureView, bilinear
 
 log = logging.getLogger(__name__)
 

@@ -109,7 +109,7 @@ from tasks.core.artifacts import (
     TriangleMesh,
     ViewSelection,
 )
-from tasks.core.geometry import camera_center, check_pose
+from tasks.core.geometry import camera_center, check_pose, project_uvz
 from tasks.core.image import undistort_rgb
 from tasks.core.outputs import TextureOutput
 from tasks.core.raycast import RayCaster
@@ -122,7 +122,6 @@ from tasks.surface.visibility import (
     bilinear,
     observe_faces,
     points_unoccluded,
-    project_uvz,
     vertex_normals_from_faces,
 )
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.artifacts import Progress
-from tasks.core.geometry import camera_center
+from tasks.core.geometry import camera_center, project_uvz
 from tasks.core.raycast import RayCaster
 
 _INVALID = np.uint32(0xFFFFFFFF)  # open3d's primitive id of a ray that hits nothing
@@ -53,21 +53,6 @@ def vertex_normals_from_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     for k in range(3):
         np.add.at(acc, F[:, k], cr)
     return acc / np.maximum(np.linalg.norm(acc, axis=1, keepdims=True), 1e-300)
-
-
-def project_uvz(K: np.ndarray, pose: np.ndarray, X: np.ndarray):
-    """(N,) u, v, z of (N, 3) world points in a camera (our pixel convention).
-
-    :func:`tasks.core.geometry.project` gives the same pixels up to rounding, but it divides
-    ``K @ x`` by z where this adds the principal point after the division: the texture
-    stage's numbers (atlas boxes, visibility at the image border) are those of this formula.
-    """
-    Xc = X @ np.ascontiguousarray(pose[:, :3].T) + pose[:, 3]
-    z = Xc[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = (K[0, 0] * Xc[:, 0] + K[0, 1] * Xc[:, 1]) / z + K[0, 2]
-        v = K[1, 1] * Xc[:, 1] / z + K[1, 2]
-    return u, v, z
 
 
 def bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:

@@ -84,3 +84,16 @@ def test_umeyama_recovers_similarity():
 def test_shape_errors_show_the_bad_shape():
     with pytest.raises(ValueError, match=r"pose.shape=\(4, 4\)"):
         geo.check_pose(np.eye(4))
+
+
+def test_project_uvz_is_project_up_to_rounding():
+    """The texture's form of the projection (principal point after the division) gives the
+    pixels and depths of :func:`project`."""
+    rng = np.random.default_rng(3)
+    K = np.array([[500.0, 0.7, 319.5], [0.0, 505.0, 239.5], [0.0, 0.0, 1.0]])
+    pose = geo.look_at([0.3, -2.0, 0.5], [0.0, 0.0, 0.0])
+    X = rng.normal(size=(500, 3))
+    uv, z = geo.project(K, pose, X)
+    u, v, z2 = geo.project_uvz(K, pose, X)
+    np.testing.assert_allclose(np.stack([u, v], axis=1), uv, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(z2, z)

@@ -23,7 +23,7 @@ from tasks.core.artifacts import (
     TexturedMesh,
     ViewSelection,
 )
-from tasks.core.geometry import intrinsics, look_at
+from tasks.core.geometry import intrinsics, look_at, project_uvz
 from tasks.core.outputs import IngestOutput, MeshOutput, SfmOutput, TextureOutput, ViewsOutput
 from tasks.core.raycast import RayCaster
 from tasks.surface import exports, labelling, visibility
@@ -263,7 +263,7 @@ def test_views_that_see_a_face_at_an_occlusion_edge_are_penalised():
         band = visibility.depth_edges(RayCaster(Va, Fa).cast(K, pose, W, H)[0], 0.03, 2)
         out = np.zeros(len(F), bool)
         for X in (cent[: len(F)], V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]):
-            u, v, _ = visibility.project_uvz(K, pose, X)
+            u, v, _ = project_uvz(K, pose, X)
             out |= visibility.sample_mask(band, u, v, W, H)
         return out
 
@@ -331,7 +331,7 @@ def test_photo_consistency_rejects_a_moving_object(quad):
     stripes = ((xx // 3 + yy // 3) % 2).astype(bool)
     views[0].rgb[90:150, 130:190] = np.where(stripes[..., None], (255, 40, 230), (150, 0, 110))
     normals, cent, _ = visibility.face_geometry(V, F)
-    u, v, _ = visibility.project_uvz(K, poses[0], cent)
+    u, v, _ = project_uvz(K, poses[0], cent)
     inside = (u > 135) & (u < 185) & (v > 95) & (v < 145)
     on = tx.texture_mrf(V, F, views, {**P, "smoothness": 0.0})
     off = tx.texture_mrf(V, F, views, {**P, "smoothness": 0.0, "outlier_rejection": False})
