@@ -101,12 +101,16 @@ def summarize(params, meta: DatasetMeta, images: list[ImageArtifact]) -> Dataset
     """
     if [im.name for im in images] != list(meta.names):
         raise InputError("ingest: images and dataset names disagree (internal planning error)")
+    # messages name a view by its file name (no folder: the result is the files' content)
+    shown = {im.name: params["file_names"].get(im.name) or im.name for im in images}
     skipped = [
-        {"name": im.name, "source": im.source, "problem": im.problem} for im in images if not im.ok
+        {"name": im.name, "file": shown[im.name], "source": im.source, "problem": im.problem}
+        for im in images
+        if not im.ok
     ]
     usable = [i for i, im in enumerate(images) if im.ok]
     if len(usable) < params["min_images"]:
-        why = "; ".join(f"{s['name']}: {s['problem']}" for s in skipped[:5])
+        why = "; ".join(f"{s['file']}: {s['problem']}" for s in skipped[:5])
         raise InputError(
             f"{meta.source}: only {len(usable)} usable image(s), at least {params['min_images']}"
             f" are needed" + (f" (skipped: {why})" if why else "")
@@ -114,7 +118,7 @@ def summarize(params, meta: DatasetMeta, images: list[ImageArtifact]) -> Dataset
     by_group: dict[str, dict[tuple, list[str]]] = {}
     for i in usable:
         im = images[i]
-        by_group.setdefault(meta.camera_group[i], {}).setdefault(im.size, []).append(im.name)
+        by_group.setdefault(meta.camera_group[i], {}).setdefault(im.size, []).append(shown[im.name])
     for group, sizes in by_group.items():
         if len(sizes) > 1:
             common = max(sizes, key=lambda s: len(sizes[s]))
@@ -152,7 +156,7 @@ def summarize(params, meta: DatasetMeta, images: list[ImageArtifact]) -> Dataset
 
 def export_summary(meta: DatasetMeta, run_dir: Path) -> dict:
     for s in meta.skipped:
-        log.warning("skipped %s: %s", s["name"], s["problem"])
+        log.warning("skipped %s: %s", s.get("file", s["name"]), s["problem"])
     return {}
 
 
@@ -195,6 +199,7 @@ def plan_ingest(cfg: dict, g) -> IngestOutput:
     where = _where([v.path for v in files.values()])
     summary = g.task(
         summarize,
+        params={"file_names": {n: Path(v.path).name for n, v in files.items()}},
         inputs={"meta": ds.meta, "images": list(images.values())},
         exports=export_summary,
         describes=f"{len(images)} images ({where})",

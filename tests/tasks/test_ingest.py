@@ -76,7 +76,7 @@ def test_downscale_scales_intrinsics_with_pixel_centres(tmp_path):
         names.append(f"im{i}")
     meta = _meta(names)
     meta.K[:] = np.array([[200.0, 0, 99.5], [0, 200.0, 49.5], [0, 0, 1]])
-    out = summarize(Params(INGEST), meta, images)
+    out = summarize(Params({**INGEST, "file_names": {}}), meta, images)
     assert out.width == [100] * 3 and out.height == [50] * 3
     # The image centre stays the image centre: (99.5 + 0.5) * 0.5 - 0.5 = 49.5.
     np.testing.assert_allclose(out.K[0], [[100.0, 0, 49.5], [0, 100.0, 24.5], [0, 0, 1]])
@@ -86,14 +86,15 @@ def test_summary_rejects_too_few_and_mixed_sizes(tmp_path):
     imgs = [_image(f"i{k}", _photo(tmp_path / f"i{k}.jpg")) for k in range(2)]
     (tmp_path / "z.jpg").write_bytes(b"")
     imgs.append(_image("z", tmp_path / "z.jpg"))
-    # the views are named (view z is z.jpg); the summary's plan describes the folder
-    with pytest.raises(InputError, match=r"only 2 usable image\(s\).*z: empty file"):
-        summarize(Params(INGEST), _meta(["i0", "i1", "z"]), imgs)
+    # files are named by their file name (no folder: the summary's plan describes the folder)
+    p = Params({**INGEST, "file_names": {"i0": "i0.jpg", "i1": "i1.jpg", "z": "z.jpg"}})
+    with pytest.raises(InputError, match=r"only 2 usable image\(s\).*z\.jpg: empty file"):
+        summarize(p, _meta(["i0", "i1", "z"]), imgs)
     imgs[2] = _image("z", _photo(tmp_path / "big.jpg", w=80, h=60))
-    with pytest.raises(InputError, match=r"different sizes.*e\.g\. i0\) but z is 80x60"):
-        summarize(Params(INGEST), _meta(["i0", "i1", "z"]), imgs)
+    with pytest.raises(InputError, match=r"different sizes.*e\.g\. i0\.jpg\) but z\.jpg is 80x60"):
+        summarize(p, _meta(["i0", "i1", "z"]), imgs)
     # One camera per image (the dataset's groups): sizes may differ.
-    out = summarize(Params(INGEST), _meta(["i0", "i1", "z"], ["i0", "i1", "z"]), imgs)
+    out = summarize(p, _meta(["i0", "i1", "z"], ["i0", "i1", "z"]), imgs)
     assert out.width == [64, 64, 80]
 
 
