@@ -198,7 +198,8 @@ def planned(hydra_ctx, tmp_path_factory):
                     shutil.copytree(DATA / "redwood_rgbd5", data)
                     shutil.copytree(data / "depth", data / "depth_copy")
                 config["dataset"]["path"] = str(data)
-            config["cache"]["root"] = str(tmp_path_factory.getbasetemp() / "keys-cache")
+            # the e2e modules' shared cache: their SfM of the built-in scene is this one's
+            config["cache"]["root"] = str(tmp_path_factory.getbasetemp() / "dense_cache")
             store = Store(config["cache"]["root"])
             cache[base] = (config, store, _plan(config, store, compute=True))
         return cache[base]
