@@ -43,9 +43,13 @@ def test_sceaux_registers_all_11(tmp_path):
 
 
 @needs_data("temple_ring")
-def test_temple_known_poses_uses_all_views_and_a_moved_folder_stays_cached(tmp_path):
+def test_temple_known_poses_uses_all_views_and_a_moved_folder_stays_cached(
+    tmp_path, tmp_path_factory
+):
     """All 47 views registered, points in the README's box; then the data folder is moved
-    and renamed: the same command on it computes nothing (keys hold contents, not paths)."""
+    and renamed: the same command on it computes nothing (keys hold contents, not paths).
+    The cache is the e2e modules' shared one: SfM of ../shared/data/temple_ring computed there
+    by other tests is this copy's too."""
     first = tmp_path / "a" / "temple_ring"
     shutil.copytree(DATA / "temple_ring", first)
     common = [
@@ -53,7 +57,7 @@ def test_temple_known_poses_uses_all_views_and_a_moved_folder_stays_cached(tmp_p
         "~views",  # SfM only: the dense stages have their own tests and take no paths
         "~densify",
         "~fuse",
-        f"cache.root={tmp_path / 'cache'}",
+        f"cache.root={tmp_path_factory.getbasetemp() / 'dense_cache'}",
     ]
     run_dir = tmp_path / "run"
     cli(*common, f"dataset.path={first}", f"hydra.run.dir={run_dir}")
