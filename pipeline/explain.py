@@ -62,7 +62,7 @@ def plan_table(g: GraphBuilder, store: Store) -> list[dict]:
     rows = []
     to_compute: set[str] = set()
     for key, node in g.nodes.items():  # declaration order is a topological order
-        if store.exists(key):
+        if store.exists(key, move_aside=False):
             rows.append({"name": node.label, "key": key, "status": "cached", "reason": ""})
         else:
             to_compute.add(key)

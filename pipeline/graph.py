@@ -251,7 +251,7 @@ class GraphBuilder:
         """
         if self.store is None:
             raise PlanError(f"{node.label}: value() needs a store")
-        if not self.store.exists(node.key):
+        if not self.store.exists(node.key, move_aside=self.executor is not None):
             if self.executor is None:
                 raise PlanIncomplete(node)
             needed, stack = {}, [node]

@@ -208,15 +208,15 @@ class Store:
         return self._ref_path(key)
 
     # -- queries -------------------------------------------------------------------------
-    def exists(self, key: str) -> bool:
+    def exists(self, key: str, move_aside: bool = True) -> bool:
         """Whether ``key``'s complete result is there.  Locally, a result folder without its
-        completion record is moved aside (``quarantine/``, with a warning) and counts as
-        absent, so the task is computed again."""
+        completion record counts as absent, and with ``move_aside`` (a run that will compute
+        it; not a dry run, which changes nothing) is moved to ``quarantine/`` with a warning."""
         if self.is_local:
             path = self._local_path(key)
             if (path / COMPLETE).is_file():
                 return True
-            if path.is_dir():
+            if move_aside and path.is_dir():
                 self._quarantine(path)
             return False
         return self.fs.exists(self._ref_path(key))

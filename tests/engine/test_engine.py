@@ -371,6 +371,18 @@ def test_a_result_without_its_completion_record_is_recomputed(tmp_path, caplog):
     assert len(list((root / "quarantine").iterdir())) == 1
 
 
+def test_a_dry_run_reports_an_incomplete_result_and_moves_nothing(tmp_path):
+    root = tmp_path / "cache"
+    cfg = toy.config(root)
+    run(cfg, tmp_path / "r1")
+    path = Store(root)._local_path(build_graph(cfg).labels["toy.source[1]"])
+    (path / "COMPLETE").unlink()
+    m = run(cfg | {"dry_run": True}, tmp_path / "dry")
+    rows = {r["name"]: r["status"] for r in m["tasks"]}
+    assert rows["toy.source[1]"] == "compute" and rows["toy.source[0]"] == "cached"
+    assert path.is_dir() and not (root / "quarantine").exists()
+
+
 def test_moving_an_artifact_class_keeps_stored_results_readable(tmp_path):
     """Results are stored under the registered name, not the module path."""
     import sys
