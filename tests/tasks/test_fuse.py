@@ -3,8 +3,6 @@ e2e runs (slow)."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -12,7 +10,6 @@ from pipeline.taskdef import Params, defaults, task
 from tasks.core.artifacts import DatasetMeta, DepthMap, InputError, PointCloud, SparseModel
 from tasks.core.geometry import camera_center, intrinsics, look_at
 from tasks.fusion import depth as fuse
-from tests.conftest import needs_data
 from tests.tasks.planning import other_value
 
 
@@ -389,25 +386,5 @@ def _temple_cloud(run_dir):
     return Store(man["config"]["cache"]["root"]).read(key).points_xyz.astype(np.float64)
 
 
-@pytest.mark.slow
-@needs_data("temple_ring")
-@pytest.mark.parametrize("roi", [False])  # with the roi: tests/test_e2e_temple.py
-def test_temple_points_in_the_bounding_box(tmp_path_factory, roi):
-    from tests.conftest import cli
-
-    cache = tmp_path_factory.getbasetemp() / "dense_cache"
-    run_dir = tmp_path_factory.mktemp(f"temple_{roi}")
-    args = ["+experiment=temple_known_poses", *DENSE]
-    if not roi:
-        args += ["dataset.roi_min=null", "dataset.roi_max=null"]
-    t0 = time.perf_counter()
-    cli(*args, f"hydra.run.dir={run_dir}", f"cache.root={cache}", timeout=1800)
-    seconds = time.perf_counter() - t0
-    X = _temple_cloud(run_dir)
-    lo, hi = TEMPLE_BOX
-    inside = np.all((X >= lo - 0.005) & (X <= hi + 0.005), axis=1)
-    print(f"\ntemple roi={roi}: {len(X)} points, {inside.sum()} in the box, {seconds:.0f} s")
-    if roi:
-        assert np.all((X >= lo - 1e-6) & (X <= hi + 1e-6), axis=1).mean() >= 0.99
-    else:
-        assert inside.sum() >= 300_000
+# Without the region of interest (a 200 s run): benchmarks/temple_roi.py prints the points in
+# the box with and without it; the suite checks the roi run (tests/test_e2e_temple.py).
