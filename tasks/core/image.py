@@ -2,6 +2,11 @@
 
 Pixel conventions are those of :mod:`tasks.core.geometry`; images are (H, W, 3) uint8 sRGB.
 OpenCV does the filtering; Pillow the decoding.
+
+Pillow's decompression-bomb limit is one process-wide value (``Image.MAX_IMAGE_PIXELS``: a
+warning above 89 Mpx, an error above 179 Mpx, which would refuse a 200 Mpx phone photo) and
+cannot be given per call; importing this module switches it off, and :func:`decode_image`
+checks its caller's ``max_pixels`` from the header instead, before any pixel is decoded.
 """
 
 from __future__ import annotations
@@ -11,10 +16,25 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from pipeline.artifacts import InputError
 
 log = logging.getLogger(__name__)
+
+Image.MAX_IMAGE_PIXELS = None  # decode_image's max_pixels replaces it (module docstring)
+
+EXIF_ORIENTATION_TAG = 0x0112
+# EXIF orientation values (2-8) and what a viewer does to show the stored pixels upright.
+EXIF_ORIENTATIONS = {
+    2: "mirrored left-right",
+    3: "rotated 180 degrees",
+    4: "mirrored top-bottom",
+    5: "mirrored and rotated 90 degrees",
+    6: "rotated 90 degrees clockwise",
+    7: "mirrored and rotated 90 degrees",
+    8: "rotated 90 degrees counter-clockwise",
+}
 
 
 def undistort_rgb(rgb: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndarray:
@@ -50,9 +70,20 @@ def colourise(values: np.ndarray, lo: float | None = None, hi: float | None = No
     return img
 
 
-def decode_image(path: str | Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB pixels of an image file; InputError naming the file otherwise."""
-    from PIL import Image, UnidentifiedImageError
+def decode_image(
+    path: str | Path, *, exif_orientation: bool = False, max_pixels: int | None = None
+) -> np.ndarray:
+    """(H, W, 3) uint8 RGB pixels of an image file; InputError naming the file otherwise.
+
+    ``exif_orientation``: turn the pixels upright as the file's EXIF orientation tag says
+    (Pillow's ``ImageOps.exif_transpose``: a portrait phone photo stored as landscape with
+    orientation 6 becomes (W, H) portrait pixels); False keeps the pixels as stored and
+    warns, naming the file, when it has a tag that a viewer would apply.  ``max_pixels``:
+    a file whose header gives more pixels (width x height) is refused before it is decoded
+    (a decompression bomb, or a picture too large to hold); None: no limit.
+    """
+    from PIL import ImageOps, UnidentifiedImageError
+    from PIL.Image import DecompressionBombError
 
     path = Path(path)
     try:
@@ -63,7 +94,26 @@ def decode_image(path: str | Path) -> np.ndarray:
         raise InputError(f"{path}: empty file (0 bytes)")
     try:
         with Image.open(path) as im:
+            w, h = im.size
+            if max_pixels is not None and w * h > int(max_pixels):
+                raise InputError(
+                    f"{path}: image too large: {w}x{h} is {round(w * h / 1e6, 1):g} Mpx, more "
+                    f"than ingest.max_pixels={int(max_pixels)} (a decompression bomb, or a "
+                    "scan too large to hold): not decoded"
+                )
             im.load()  # raises on truncated data
+            orientation = im.getexif().get(EXIF_ORIENTATION_TAG, 1)
+            if orientation in EXIF_ORIENTATIONS:
+                if exif_orientation:
+                    im = ImageOps.exif_transpose(im)
+                else:
+                    log.warning(
+                        "%s: EXIF orientation %d (%s) not applied: the pixels are used as "
+                        "stored, as the dataset's calibration expects",
+                        path,
+                        orientation,
+                        EXIF_ORIENTATIONS[orientation],
+                    )
             if im.mode in ("I;16", "I;16B", "I", "F"):
                 arr = np.asarray(im, dtype=np.float64)
                 top = arr.max() or 1.0
@@ -72,5 +122,7 @@ def decode_image(path: str | Path) -> np.ndarray:
             return np.asarray(im.convert("RGB"), dtype=np.uint8).copy()
     except UnidentifiedImageError as exc:
         raise InputError(f"{path}: not a decodable image (unknown or corrupt format)") from exc
+    except DecompressionBombError as exc:  # Pillow's own limit, where someone set it again
+        raise InputError(f"{path}: image too large ({exc}): not decoded") from exc
     except (OSError, SyntaxError, ValueError) as exc:
         raise InputError(f"{path}: corrupt image ({exc})") from exc

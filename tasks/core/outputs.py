@@ -27,6 +27,10 @@ class ViewInput:
     camera_group: str = "default"  # views of one group share intrinsics
     path: str | None = None  # image file (folder datasets); content-hashed by ingest
     render: Node | None = None  # RenderedView (synthetic scenes)
+    # True: ingest turns the file's pixels upright as its EXIF orientation tag says (photos
+    # without calibration); False: the pixels stay as stored, the grid a given calibration
+    # was measured on.
+    exif_orientation: bool = False
 
 
 @dataclass(frozen=True)
@@ -42,6 +46,9 @@ class DatasetOutput:
     renders: dict[str, Node] = field(default_factory=dict)
     depth_frames: dict[str, Node] = field(default_factory=dict)  # DepthFrame (rgbd folders)
     stereo_pairs: dict[str, Node] = field(default_factory=dict)  # StereoPair by pair name
+    # The file name the known intrinsics (DatasetMeta.K) come from ("K.txt", "cameras.txt"),
+    # for messages about them; empty when none is given or they come from config values.
+    intrinsics_from: str = ""
 
     def depth_sources(self) -> dict[str, Node]:
         """Views with a depth frame: the RGB-D frames, else the synthetic renders (their

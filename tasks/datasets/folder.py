@@ -1,12 +1,15 @@
 """``dataset=folder``: a folder of photos, with optional calibration and known poses.
 
-Reads: ``dataset.path`` (images with the extensions in ``dataset.extensions``; anything else
-is skipped with a warning), optionally a calibration file (a 3x3 ``K.txt``) and known poses
-(Middlebury ``*_par.txt`` or a COLMAP text model folder).  With ``"auto"`` these are looked
-for in the folder itself.  Writes: one :class:`~tasks.core.artifacts.DatasetMeta` task
-(``dataset.folder``) whose key covers the calibration and pose files' contents (a COLMAP
-model's ``cameras.txt`` and ``images.txt`` are its input files); the images themselves are
-read by ``ingest``, one task per image.  No path enters a key or a result: moving the folder
+Reads: ``dataset.path`` (images with the extensions in ``dataset.extensions``; anything else,
+and a broken link, is skipped with a warning naming it), optionally a calibration file (a 3x3
+``K.txt``) and known poses (Middlebury ``*_par.txt`` or a COLMAP text model folder).  With
+``"auto"`` these are looked for in the folder itself.  Without either, ``ingest`` turns
+photos upright by their EXIF orientation; with one, the pixels stay as stored, the grid the
+calibration was measured on (``ViewInput.exif_orientation``, see :mod:`tasks.sparse.ingest`).
+Writes: one :class:`~tasks.core.artifacts.DatasetMeta` task (``dataset.folder``) whose key
+covers the calibration and pose files' contents (a COLMAP model's ``cameras.txt`` and
+``images.txt`` are its input files); the images themselves are read by ``ingest``, one task
+per image.  No path enters a key or a result: moving the folder
 keeps every task cached (``DatasetMeta.source`` is "folder of N images"; messages name the
 folder from the plan).
 
@@ -161,21 +164,27 @@ def plan_folder(cfg: dict, g) -> DatasetOutput:
     files = {}
     calibration = find_file(folder, cfg["calibration"], ["K.txt", "k.txt"])
     poses = find_file(folder, cfg["poses"], ["*_par.txt", "sparse/0", "sparse"])
+    intrinsics_from = ""  # the file K comes from (known poses give K too and override K.txt)
     if calibration:
         files["calibration"] = calibration
+        intrinsics_from = calibration.name
     if poses and poses.is_dir():  # a COLMAP text model folder: its two text files
         files["colmap_cameras"] = poses / "cameras.txt"
         files["colmap_images"] = poses / "images.txt"
+        intrinsics_from = "cameras.txt"
     elif poses:
         files["poses"] = poses
+        intrinsics_from = poses.name
     meta = g.task(
         _folder_meta_task,
         params={"names": names},
         files=files,
         describes=f"{folder} ({len(names)} images)",
     )
+    # A given calibration was measured on the pixels as stored: EXIF orientation only without.
+    upright = not intrinsics_from
     views = {
-        nm: ViewInput(name=nm, camera_group=grp, path=str(p))
+        nm: ViewInput(name=nm, camera_group=grp, path=str(p), exif_orientation=upright)
         for nm, p, grp in zip(names, images, groups)
     }
-    return DatasetOutput(meta=meta, views=views)
+    return DatasetOutput(meta=meta, views=views, intrinsics_from=intrinsics_from)

@@ -309,4 +309,7 @@ def plan_rgbd(cfg: dict, g) -> DatasetOutput:
         describes=f"{folder} ({len(names)} RGB-D frames)",
     )
     views = {nm: ViewInput(name=nm, path=str(c)) for nm, c in zip(names, colors)}
-    return DatasetOutput(meta=meta, views=views, depth_frames=depth_frames)
+    intrinsics_from = intr.name if intr is not None else "dataset.fx/fy/cx/cy"
+    return DatasetOutput(
+        meta=meta, views=views, depth_frames=depth_frames, intrinsics_from=intrinsics_from
+    )

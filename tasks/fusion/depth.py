@@ -25,7 +25,9 @@ agree on are kept, then merged per voxel (mean position, normal and colour); the
 units when given.  ``method: colmap`` runs pycolmap's ``stereo_fusion`` (COLMAP's
 StereoFusion, CPU) on the same depth and normal maps instead, written with
 ``pycolmap.DepthMap.from_array`` / ``NormalMap`` into a temporary COLMAP workspace, and applies
-the same voxel merge.  Both drop points outside the region of interest.
+the same voxel merge.  Both drop points outside the region of interest.  A fusion of 0
+points stops the run with a message saying why (no depth in the maps, none agreed on, none
+in the region of interest): no later stage has anything to work on.
 """
 
 from __future__ import annotations
@@ -505,7 +507,8 @@ def dense_metrics(
 # Stage wiring
 # ------------------------------------------------------------------------------------------
 
-VERSION = {"points": "1", "metrics": "1"}
+# points 2: a fusion of 0 points stops the run (require_points)
+VERSION = {"points": "2", "metrics": "1"}
 
 DepthFuseConfig = schema("DepthFuseConfig", "tasks.fusion.depth:plan_depth", DEFAULT_PARAMS)
 CONFIGS = {("fuse", "depth"): DepthFuseConfig}
@@ -526,6 +529,31 @@ def colour_images(depth_maps, images, model) -> list:
     return out
 
 
+def require_points(cloud: PointCloud, depth_maps: Sequence[DepthMap], params, roi) -> None:
+    """InputError when the fused cloud is empty, saying why: no depth map holds depth, or
+    no pixel passed the agreement test (``params``: :data:`FUSE_READS`), or none lies in the
+    region of interest ``roi`` (as :func:`fuse_depth_maps`; None: no region)."""
+    if len(np.asarray(cloud.points_xyz).reshape(-1, 3)):
+        return
+    n = len(depth_maps)
+    with_depth = sum(bool(np.isfinite(np.asarray(dm.depth_z_m)).any()) for dm in depth_maps)
+    if with_depth == 0:
+        why = (
+            f"none of the {n} depth maps holds any depth (densify found none: look at its "
+            "depth pictures, and at the sparse model it started from)"
+        )
+    else:
+        why = (
+            f"no pixel of the {with_depth} of {n} depth maps that hold depth is agreed on by "
+            f"fuse.min_views={params['min_views']} maps within fuse.max_rel_depth="
+            f"{params['max_rel_depth']} and fuse.max_normal_deg={params['max_normal_deg']}"
+        )
+        if roi is not None:
+            why += " inside the region of interest (dataset.roi_min / roi_max: is it right?)"
+        why += "; lower fuse.min_views or raise fuse.max_rel_depth, or check densify's maps"
+    raise InputError(f"fuse.points: the depth maps fused into 0 points: {why}")
+
+
 @task("fuse.points", version=VERSION["points"], reads=FUSE_READS)
 def points_task(
     params,
@@ -535,7 +563,8 @@ def points_task(
     selection: ViewSelection,
     progress=None,
 ) -> PointCloud:
-    """Task ``fuse.points``: the depth maps fused into the model-frame cloud (``method``)."""
+    """Task ``fuse.points``: the depth maps fused into the model-frame cloud (``method``);
+    InputError when it has no point (:func:`require_points`): nothing to mesh follows."""
     t0 = time.perf_counter()
     colours = colour_images(depth_maps, images, model)
     index = {n: i for i, n in enumerate(model.names)}
@@ -554,6 +583,7 @@ def points_task(
         len(cloud.points_xyz),
         time.perf_counter() - t0,
     )
+    require_points(cloud, depth_maps, params, roi)
     return cloud
 
 

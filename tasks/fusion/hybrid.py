@@ -15,7 +15,8 @@ Reads
 Writes
     * ``fuse.points``: the MVS cloud, exactly ``fuse=depth``'s task (same name, version,
       params and inputs, hence the same cache key: a run of ``fuse=depth`` with the same
-      values already computed it); not exported here;
+      values already computed it); not exported here.  An MVS cloud of 0 points stops the
+      run there, as with ``fuse=depth``: MVS is the base the other points fill in;
     * ``fuse.stereo_scale`` (with stereo): :class:`~tasks.core.artifacts.Metrics`
       ``dense.stereo.model_per_m`` (model units per metre the stereo depths are multiplied by)
       and ``dense.stereo.scale_source``: 0 the model is metric (1), 1 the depth camera's
@@ -26,7 +27,7 @@ Writes
       the views agree;
     * ``fuse.hybrid``: the :class:`~tasks.core.artifacts.PointCloud` with ``source`` 0 (MVS), 1
       (depth camera), 2 (stereo); export ``dense.ply`` (binary PLY: position, normal, colour,
-      ``uchar source``);
+      ``uchar source``); a cloud of 0 points stops the run with a message;
     * ``dense.metrics``: ``dense.*`` of :func:`tasks.fusion.depth.dense_metrics` for the hybrid
       cloud, ``dense.source.<mvs|depth_camera|stereo>`` (share of the points) and ``..._points``
       (counts), and with ``compare_mvs`` the MVS cloud's own ``dense.*`` as
@@ -172,7 +173,8 @@ HYBRID_READS = (
 METRICS_READS = (*fuse.EVAL_READS, "compare_mvs")
 
 
-VERSION = {"hybrid": "2", "stereo_scale": "1", "metrics": "1"}
+# hybrid 3: a cloud of 0 points stops the run
+VERSION = {"hybrid": "3", "stereo_scale": "1", "metrics": "1"}
 
 HybridFuseConfig = schema("HybridFuseConfig", "tasks.fusion.hybrid:plan_hybrid", DEFAULT_PARAMS)
 CONFIGS = {("fuse", "hybrid"): HybridFuseConfig}
@@ -645,7 +647,8 @@ def hybrid_task(
     stereo_scale: Metrics | None = None,
     progress=None,
 ) -> PointCloud:
-    """Task ``fuse.hybrid``: the auxiliary maps of the views in use into the MVS cloud.
+    """Task ``fuse.hybrid``: the auxiliary maps of the views in use into the MVS cloud;
+    InputError when the result has no point.
 
     ``frames`` (depth camera) and ``stereo`` / ``stereo_scale`` are given when
     ``use_depth_camera`` / ``use_stereo`` put them in use (the planner's choice).
@@ -711,6 +714,20 @@ def hybrid_task(
         aux_view,
         progress,
     )
+    if not len(cloud.points_xyz):
+        n_mvs = len(mvs.points_xyz)
+        mvs_part = (
+            f"all {n_mvs} MVS points lie where the depth camera sees through them "
+            "(fuse.mvs_contradict_rel)"
+            if n_mvs
+            else "the MVS cloud is empty"
+        )
+        raise InputError(
+            f"fuse.hybrid: the fused cloud has 0 points: {mvs_part}, and none of the "
+            f"{len(aux_maps)} depth-camera / stereo maps in use gave a consistent point "
+            f"(fuse.aux_min_views={params['aux_min_views']} must agree; are the maps "
+            "registered to the model?)"
+        )
     shares = source_shares(cloud)
     log.info(
         "fuse=hybrid: %d points (MVS %.1f %%, depth camera %.1f %%, stereo %.1f %%) in %.1f s",

@@ -21,7 +21,8 @@ Writes
       blocks of every active block;
     * ``fuse.tsdf``: :class:`TsdfSurface`, the mesh (marching cubes) and point cloud (zero
       crossings) of the last state, in the model frame; exports ``tsdf_mesh.ply`` and
-      ``tsdf_points.ply`` (names ``tsdf_mesh``, ``tsdf_points``);
+      ``tsdf_points.ply`` (names ``tsdf_mesh``, ``tsdf_points``); a grid without surface (0
+      vertices and 0 points) stops the run with a message;
     * ``fuse.tsdf_metrics`` (built-in scene only): :class:`~tasks.core.artifacts.Metrics`
       ``tsdf.*``, accuracy / completeness / F-score of the mesh vertices per object against the
       ground-truth mesh (``tasks.core.depth.gt_cloud_metrics``).
@@ -72,7 +73,8 @@ from tasks.core.outputs import FuseOutput
 from tasks.io.ply import write_ply
 
 log = logging.getLogger(__name__)
-VERSION = {"filter": "1", "chunk": "1", "surface": "1", "metrics": "1"}
+# surface 2: a grid without surface stops the run
+VERSION = {"filter": "1", "chunk": "1", "surface": "2", "metrics": "1"}
 
 DEFAULT_PARAMS: dict = {
     "voxel_size_m": 0.01,  # voxel side, metres (converted to model units by depth_camera.scale)
@@ -295,11 +297,35 @@ def chunk_task(params, frames: list, images: list, prev=None, scale=None) -> Tsd
     return state
 
 
+def require_surface(state: TsdfState, n_vertices: int, n_points: int, weight_threshold) -> None:
+    """InputError when the final grid gives no surface (0 vertices and 0 points), saying why:
+    no frame put depth into the grid, or no voxel reached the weight threshold."""
+    if n_vertices or n_points:
+        return
+    frames = len(state.frames)
+    if not len(state.keys):
+        why = (
+            f"none of the {frames} depth frames put any depth into the grid (every pixel "
+            "invalid, or farther than fuse.depth_max_m: look at the depth frames and their "
+            "units)"
+        )
+    else:
+        why = (
+            f"the {len(state.keys)} blocks the {frames} frames touched hold no surface with "
+            f"fuse.weight_threshold={weight_threshold:g} (frames that do not overlap, or "
+            "poses that do not fit the depth: lower the threshold or check the trajectory)"
+        )
+    raise InputError(f"fuse.tsdf: the TSDF fused into 0 points: {why}")
+
+
 @task("fuse.tsdf", version=VERSION["surface"], reads=SURFACE_READS)
 def surface_task(params, state: TsdfState, scale=None) -> TsdfSurface:
-    """Task ``fuse.tsdf``: marching-cubes mesh and surface points of the final grid."""
-    vbg = restore_grid(state, params["block_count"])
+    """Task ``fuse.tsdf``: marching-cubes mesh and surface points of the final grid;
+    InputError when it has neither (:func:`require_surface`)."""
     wt = float(params["weight_threshold"])
+    if not len(state.keys):  # open3d's extraction fails on an empty grid (a RuntimeError)
+        require_surface(state, 0, 0, wt)
+    vbg = restore_grid(state, params["block_count"])
     mesh = vbg.extract_triangle_mesh(weight_threshold=wt)
     pcd = vbg.extract_point_cloud(weight_threshold=wt)
 
@@ -321,6 +347,7 @@ def surface_task(params, state: TsdfState, scale=None) -> TsdfSurface:
         len(F),
         len(P),
     )
+    require_surface(state, len(V), len(P), wt)
     return TsdfSurface(
         vertices=V,
         faces=F,

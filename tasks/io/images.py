@@ -19,20 +19,33 @@ IGNORED_NAMES = {"thumbs.db", ".ds_store", "desktop.ini"}
 
 
 def list_images(folder: str | Path, extensions: list[str]) -> list[Path]:
-    """Image files of ``folder`` sorted by name; warns about every other file it skips."""
+    """Image files of ``folder`` sorted by name; warns about every other file it skips (also
+    a broken link, whose file is gone: the rest of the folder is still a dataset)."""
     folder = Path(folder).expanduser()
     if not folder.is_dir():
         raise InputError(f"dataset.path={folder}: no such folder")
     exts = {e.lower() for e in extensions}
     images = []
     for p in sorted(folder.iterdir()):
-        if p.is_dir() or p.name.startswith("."):
+        if p.name.startswith("."):
+            continue
+        if p.is_symlink() and not p.exists():
+            log.warning("%s: a broken link to %s, skipped", p, _link_target(p))
+            continue
+        if p.is_dir():
             continue
         if p.suffix.lower() in exts:
             images.append(p)
         elif p.name.lower() not in IGNORED_NAMES and not _is_side_file(p):
             log.warning("skipping %s: not an image (extension %r)", p, p.suffix)
     return images
+
+
+def _link_target(p: Path) -> str:
+    try:
+        return str(p.readlink())
+    except OSError as exc:
+        return f"an unreadable target ({exc.strerror})"
 
 
 def _is_side_file(p: Path) -> bool:
@@ -63,9 +76,10 @@ def find_file(folder: Path, value, patterns: list[str]) -> Path | None:
 def image_size(path: Path) -> tuple[int, int]:
     """(width, height) of an image from its header (Pillow); InputError naming the file."""
     from PIL import Image, UnidentifiedImageError
+    from PIL.Image import DecompressionBombError
 
     try:
         with Image.open(path) as im:
             return im.size
-    except (UnidentifiedImageError, OSError) as exc:
+    except (UnidentifiedImageError, DecompressionBombError, OSError) as exc:
         raise InputError(f"{path}: not a decodable image ({exc})") from exc

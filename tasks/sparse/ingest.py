@@ -3,21 +3,39 @@
 Reads: the dataset's views (image files, or rendered views of the built-in scene) and its
 :class:`~tasks.core.artifacts.DatasetMeta`.  Writes: one
 :class:`~tasks.core.artifacts.ImageArtifact` per view (``ingest.image[<view>]``, reads
-``max_size``), and ``ingest.summary`` (reads ``min_images``), the dataset metadata completed
-with the image sizes (and intrinsics scaled when images were downscaled) that every later
-stage reads.
+``max_size`` and ``max_pixels``), and ``ingest.summary`` (reads ``min_images``), the dataset
+metadata completed with the image sizes (and intrinsics scaled when images were downscaled)
+that every later stage reads.
 
 Results hold no paths: an image's key is its file's content hash, so the same bytes in
 another folder are the same result, and ``ImageArtifact.source`` only says ``"file"`` or
 ``"render"``; a problem is stored without the file name.  Messages that name files come from
-the plan (the tasks' ``describes``) and the warnings logged while a file is decoded.
+the plan (the tasks' ``describes``, the file names the planner passes) and the warnings
+logged while a file is decoded.
 
-An unreadable file (empty, truncated or not an image) is skipped with a warning naming it
-and the problem; fewer than ``min_images`` usable images, or images of different sizes in
-one camera group (the dataset's groups, ``DatasetMeta.camera_group``), stop the run with a
-message naming the views.  Decoding is Pillow's (it detects
-truncated JPEGs, which OpenCV decodes silently into grey); the EXIF orientation flag is
-deliberately ignored, as COLMAP does, so that pixels match a given calibration.
+An unusable file is skipped with a warning naming it and the problem: empty, truncated or
+not an image, or larger than ``max_pixels`` (read from the header, before any pixel is
+decoded: a decompression bomb, a PNG claiming 100000 x 100000 pixels, is never decoded; the
+default, 250 Mpx, is above every camera's photos, 200 Mpx phone modes and 150 Mpx medium
+format included).  A broken link among the photos is skipped when the folder is listed
+(:func:`tasks.io.images.list_images`).  The run stops with a message naming the views
+when fewer than ``min_images`` images are usable, when an image is smaller than
+:data:`MIN_IMAGE_SIDE` pixels on its short side (SIFT finds next to nothing there: a run
+would end with an empty model), when images of one camera group (``DatasetMeta.camera_group``)
+differ in size, or when the given intrinsics put the principal point outside the image
+(``K.txt`` for another image size, typically).
+
+Decoding is Pillow's (it detects truncated JPEGs, which OpenCV decodes silently into grey).
+EXIF orientation: photos without calibration are turned upright as their EXIF orientation
+tag says (``ImageOps.exif_transpose``), so a portrait phone photo is a portrait image and
+its upright size is the one the camera groups and the size check see (a mix of portrait and
+landscape photos of one camera then needs ``dataset.camera_mode=per_image``).  Where the
+dataset gives calibration (``K.txt``, ``*_par.txt``, a COLMAP model; the RGB-D and stereo
+datasets always do) the pixels stay as stored, with a warning naming each file whose tag is
+not applied: a calibration is measured on a pixel grid, and COLMAP, whose ``cameras.txt``
+these often are, never rotates pixels (it reads the tag only to orient its features, so
+that one camera model serves every orientation).  The dataset says which
+(``ViewInput.exif_orientation``).
 """
 
 from __future__ import annotations
@@ -37,7 +55,17 @@ from tasks.core.image import decode_image
 from tasks.core.outputs import IngestOutput
 
 log = logging.getLogger(__name__)
-VERSION = {"image": "1", "summary": "1"}
+# image 2: EXIF orientation applied (files without calibration), max_pixels;
+# summary 2: minimum image side, principal point inside the image
+VERSION = {"image": "2", "summary": "2"}
+
+# Pixels on an image's short side below which it is refused: the floor of inputs that
+# cannot be meant (thumbnails, icons).  SIFT's descriptor windows at its finest scales are
+# some 10-20 px across and features within about that of the border are dropped: with the
+# default sfm values a random texture gives 12 features at 20 x 20, 40 at 32 x 32 and 160
+# at 64 x 64, where SfM wants 100 inliers for its first pair (a run that registers too few
+# views is stopped by sfm).  The smallest images the project's tests ingest are 64 x 48.
+MIN_IMAGE_SIDE = 32
 
 
 @dataclass
@@ -45,6 +73,8 @@ class IngestConfig:
     impl: str = "tasks.sparse.ingest:plan_ingest"
     max_size: Any = None
     """Downscale images whose long side exceeds this many pixels (intrinsics follow); null: keep."""
+    max_pixels: int = 250_000_000
+    """Skip (with a warning) an image of more pixels than this, before decoding it."""
     min_images: int = 3
     """Fewer usable images than this stops the run."""
 
@@ -64,40 +94,115 @@ def _downscale(rgb: np.ndarray, max_size) -> tuple[np.ndarray, float]:
     return out, w / rgb.shape[1]
 
 
-@task("ingest.image", version=VERSION["image"], reads=("max_size",))
+def _unusable(name: str, source: str, problem: str) -> ImageArtifact:
+    return ImageArtifact(name=name, source=source, ok=False, problem=problem)
+
+
+@task("ingest.image", version=VERSION["image"], reads=("max_size", "max_pixels"))
 def ingest_file(params, path: str) -> ImageArtifact:
     """Decode one image file; an unusable file gives ``ok=False`` with the problem.
 
-    ``params``: ``name`` (the view) and ``max_size``.  The warning names the file; the stored
-    problem does not (the result is the file's content, wherever it lies).
+    ``params``: ``name`` (the view), ``exif_orientation`` (turn the pixels upright by the
+    file's EXIF tag: the dataset's ``ViewInput.exif_orientation``), ``max_size`` and
+    ``max_pixels``.  The warning names the file; the stored problem does not (the result is
+    the file's content, wherever it lies).
     """
     try:
-        rgb = decode_image(path)
+        rgb = decode_image(
+            path, exif_orientation=params["exif_orientation"], max_pixels=params["max_pixels"]
+        )
     except InputError as exc:
         log.warning("skipping %s", exc)
-        return ImageArtifact(
-            name=params["name"],
-            source="file",
-            ok=False,
-            problem=str(exc).removeprefix(f"{Path(path)}: "),
-        )
+        return _unusable(params["name"], "file", str(exc).removeprefix(f"{Path(path)}: "))
     rgb, scale = _downscale(rgb, params["max_size"])
     return ImageArtifact(name=params["name"], source="file", ok=True, rgb=rgb, scale=scale)
 
 
-@task("ingest.image", version=VERSION["image"], reads=("max_size",))
+@task("ingest.image", version=VERSION["image"], reads=("max_size", "max_pixels"))
 def ingest_render(params, view) -> ImageArtifact:
-    """Take the colour image of a rendered view of the built-in scene."""
+    """Take the colour image of a rendered view of the built-in scene (``max_pixels`` holds
+    for it as for a file: a larger render is skipped with a warning)."""
+    h, w = np.shape(view.rgb)[:2]
+    if w * h > int(params["max_pixels"]):
+        problem = f"image too large: {w}x{h} is more than ingest.max_pixels={params['max_pixels']}"
+        log.warning("skipping rendered view %s: %s", params["name"], problem)
+        return _unusable(params["name"], "render", problem)
     rgb, scale = _downscale(np.ascontiguousarray(view.rgb, dtype=np.uint8), params["max_size"])
     return ImageArtifact(name=params["name"], source="render", ok=True, rgb=rgb, scale=scale)
+
+
+def _check_image_sides(images: list[ImageArtifact], usable: list[int], shown: dict) -> None:
+    """InputError naming the usable images whose short side is below MIN_IMAGE_SIDE."""
+    small = [images[i] for i in usable if min(images[i].size) < MIN_IMAGE_SIDE]
+    if not small:
+        return
+    listed = ", ".join(f"{shown[im.name]} is {im.size[0]}x{im.size[1]}" for im in small[:5])
+    more = f" and {len(small) - 5} more" if len(small) > 5 else ""
+    raise InputError(
+        f"{len(small)} image(s) too small to reconstruct from: {listed}{more}; an image "
+        f"needs at least {MIN_IMAGE_SIDE} pixels on its short side for features to be found "
+        "(thumbnails or icons? use the full-size photos; ingest.max_size well above that)"
+    )
+
+
+def _check_sizes(group: str, sizes: dict[tuple, list[str]]) -> None:
+    """InputError when one camera group mixes image sizes (``sizes``: (w, h) -> views)."""
+    if len(sizes) <= 1:
+        return
+    common = max(sizes, key=lambda s: len(sizes[s]))
+    odd = [(s, views) for s, views in sizes.items() if s != common]
+    (w, h), views = odd[0]
+    hint = (
+        " They are one size turned by 90 degrees (portrait and landscape photos, turned "
+        "upright by their EXIF orientation?): set dataset.camera_mode=per_image to give each "
+        "its own camera."
+        if (h, w) == common
+        else " Resize them, or set dataset.camera_mode=per_image to give each its own camera."
+    )
+    raise InputError(
+        f"images of different sizes in camera group {group!r}: {len(sizes[common])} are "
+        f"{common[0]}x{common[1]} (e.g. {sizes[common][0]}) but {views[0]} is {w}x{h}.{hint}"
+    )
+
+
+def _check_principal_points(
+    given: np.ndarray, K: np.ndarray, images: list[ImageArtifact], keep: list[int], shown, source
+) -> None:
+    """InputError naming the intrinsics' file when a known principal point lies outside its
+    image.  Pixel centres are integers (:mod:`tasks.core.geometry`), so a W x H image spans
+    [-0.5, W - 0.5] x [-0.5, H - 0.5].  ``given``: (N, 3, 3) the dataset's K (the file's
+    pixels); ``K``: the same scaled to the ingested images (``ingest.max_size``);
+    ``source``: the file the intrinsics come from, or "" (named generically)."""
+    for i in keep:
+        if not np.isfinite(K[i]).all():
+            continue
+        im = images[i]
+        w, h = im.size
+        cx, cy = float(K[i, 0, 2]), float(K[i, 1, 2])
+        if -0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5:
+            continue
+        scaled = (
+            "" if im.scale == 1.0 else f" as ingested (downscaled: it scales to ({cx:g}, {cy:g}))"
+        )
+        raise InputError(
+            f"{source or 'the dataset intrinsics'}: principal point "
+            f"({given[i, 0, 2]:g}, {given[i, 1, 2]:g}) lies outside the image {shown[im.name]}, "
+            f"which is {w}x{h} pixels{scaled}: the intrinsics are for another image size "
+            "(measured on the full-resolution photos?). Scale K to these images, or use the "
+            "images it was measured on."
+        )
 
 
 @task("ingest.summary", version=VERSION["summary"], reads=("min_images",))
 def summarize(params, meta: DatasetMeta, images: list[ImageArtifact]) -> DatasetMeta:
     """Validate the image set as a whole and complete the metadata with sizes.
 
-    Raises InputError naming the views when fewer than ``min_images`` are usable or when one
-    camera group (``meta.camera_group``) mixes image sizes.
+    ``params``: ``min_images``, ``file_names`` (view -> file name, for messages) and
+    ``intrinsics_from`` (the file name the known K comes from, or "").  Raises InputError
+    naming the views when fewer than ``min_images`` are usable, when an image's short side is
+    below :data:`MIN_IMAGE_SIDE` pixels, when one camera group (``meta.camera_group``) mixes
+    image sizes, or naming the intrinsics' file when a known principal point lies outside
+    its image.
     """
     if [im.name for im in images] != list(meta.names):
         raise InputError("ingest: images and dataset names disagree (internal planning error)")
@@ -115,20 +220,13 @@ def summarize(params, meta: DatasetMeta, images: list[ImageArtifact]) -> Dataset
             f"{meta.source}: only {len(usable)} usable image(s), at least {params['min_images']}"
             f" are needed" + (f" (skipped: {why})" if why else "")
         )
+    _check_image_sides(images, usable, shown)
     by_group: dict[str, dict[tuple, list[str]]] = {}
     for i in usable:
         im = images[i]
         by_group.setdefault(meta.camera_group[i], {}).setdefault(im.size, []).append(shown[im.name])
     for group, sizes in by_group.items():
-        if len(sizes) > 1:
-            common = max(sizes, key=lambda s: len(sizes[s]))
-            odd = [(s, views) for s, views in sizes.items() if s != common]
-            (w, h), views = odd[0]
-            raise InputError(
-                f"images of different sizes in camera group {group!r}: {len(sizes[common])} are "
-                f"{common[0]}x{common[1]} (e.g. {sizes[common][0]}) but {views[0]} is {w}x{h}. "
-                "Resize them, or set dataset.camera_mode=per_image to give each its own camera."
-            )
+        _check_sizes(group, sizes)
     keep = usable
     K = np.array(meta.K, dtype=np.float64)
     for i in keep:
@@ -137,6 +235,9 @@ def summarize(params, meta: DatasetMeta, images: list[ImageArtifact]) -> Dataset
             # pixel centres: u' + 0.5 = s (u + 0.5)
             K[i, :2, :2] *= s
             K[i, :2, 2] = s * (K[i, :2, 2] + 0.5) - 0.5
+    if len(K):
+        given = np.asarray(meta.K, dtype=np.float64)
+        _check_principal_points(given, K, images, keep, shown, params["intrinsics_from"])
     # A plain DatasetMeta: subclasses (the built-in scene) carry render data nobody needs here.
     base = DatasetMeta(**{f.name: getattr(meta, f.name) for f in dataclasses.fields(DatasetMeta)})
     out = dataclasses.replace(
@@ -181,7 +282,13 @@ def plan_ingest(cfg: dict, g) -> IngestOutput:
     nodes = {
         **g.map(
             ingest_file,
-            {n: {"params": {"name": n}, "files": {"path": v.path}} for n, v in files.items()},
+            {
+                n: {
+                    "params": {"name": n, "exif_orientation": v.exif_orientation},
+                    "files": {"path": v.path},
+                }
+                for n, v in files.items()
+            },
         ),
         **g.map(
             ingest_render,
@@ -199,7 +306,10 @@ def plan_ingest(cfg: dict, g) -> IngestOutput:
     where = _where([v.path for v in files.values()])
     summary = g.task(
         summarize,
-        params={"file_names": {n: Path(v.path).name for n, v in files.items()}},
+        params={
+            "file_names": {n: Path(v.path).name for n, v in files.items()},
+            "intrinsics_from": ds.intrinsics_from,
+        },
         inputs={"meta": ds.meta, "images": list(images.values())},
         exports=export_summary,
         describes=f"{len(images)} images ({where})",

@@ -861,6 +861,35 @@ def map_incremental(
     return model
 
 
+# A model of fewer registered views is no reconstruction to densify: the run stops there.
+MIN_REGISTERED_VIEWS = 3
+
+
+def require_registered_views(model: SparseModel, matches: Matches, params: dict) -> None:
+    """InputError when incremental mapping registered fewer than :data:`MIN_REGISTERED_VIEWS`
+    views: how many of how many, the verified view pairs, the mapper's notes and advice.
+
+    ``params``: the mapping values (:data:`MAP_KEYS`; the advice quotes two of them)."""
+    n = len(model.names)
+    registered = int(np.asarray(model.registered, bool).sum())
+    if registered >= MIN_REGISTERED_VIEWS:
+        return
+    inliers = np.diff(np.asarray(matches.offsets, np.int64))
+    verified = int((inliers >= int(params["min_num_matches"])).sum())
+    # the mapper's notes on the outcome (no model, smaller models, views left out), not
+    # those on the cameras it started from
+    outcome = [note for note in model.notes if "model" in note]
+    why = "; ".join(outcome) or "the mapper found no larger model"
+    raise InputError(
+        f"sfm: only {registered} of {n} views registered, at least {MIN_REGISTERED_VIEWS} are "
+        f"needed to go on ({verified} view pairs with {params['min_num_matches']} or more "
+        f"verified matches; {why}). The photos need texture and overlap: each part of the "
+        "scene in 3 or more photos taken a few steps apart, not from one spot; add photos in "
+        f"between, or lower sfm.init_min_num_inliers={params['init_min_num_inliers']} and "
+        f"sfm.abs_pose_min_num_inliers={params['abs_pose_min_num_inliers']}."
+    )
+
+
 def triangulate_known_poses(
     features: list[Features],
     matches: Matches,
@@ -1133,7 +1162,8 @@ def write_points_picture(model: SparseModel, path: Path, max_points: int = 30000
 # Stage wiring: config schemas and planners (declarative; the engine runs the tasks)
 # ------------------------------------------------------------------------------------------
 
-VERSION = {"extract": "1", "match": "1", "map": "1", "triangulate": "1", "metrics": "2"}
+# map 2: fewer than MIN_REGISTERED_VIEWS registered views stop the run
+VERSION = {"extract": "1", "match": "1", "map": "2", "triangulate": "1", "metrics": "2"}
 
 # What each task reads (a matching option must not re-extract features).
 EXTRACT_KEYS = (
@@ -1218,9 +1248,13 @@ def _match_task(params, features: list, meta: DatasetMeta, progress=None) -> Mat
 
 @task("sfm.map", version=VERSION["map"], reads=MAP_KEYS)
 def _map_task(params, features, matches, meta, images, progress=None) -> SparseModel:
-    return map_incremental(
+    """Incremental mapping of the usable views; stops the run (InputError) when fewer than
+    :data:`MIN_REGISTERED_VIEWS` register (:func:`require_registered_views`)."""
+    model = map_incremental(
         _usable(features, meta), matches, meta, params, _usable(images, meta), progress
     )
+    require_registered_views(model, matches, params)
+    return model
 
 
 @task("sfm.triangulate", version=VERSION["triangulate"], reads=TRIANGULATE_KEYS)

@@ -14,6 +14,7 @@ from pipeline.taskdef import defaults
 from tasks.core.artifacts import InputError
 from tasks.datasets import stereo as DS
 from tasks.dense import stereo as S
+from tasks.sparse.ingest import IngestConfig
 from tests.conftest import DATA, needs_data
 from tests.tasks.planning import run_node
 
@@ -212,7 +213,10 @@ def test_pipeline_run_on_a_folder_of_pairs(tmp_path):
     (data / "stereo.json").write_text(json.dumps({"focal_px": 200, "baseline_m": 0.1}))
     config = {
         "dataset": {"impl": "tasks.datasets.stereo:plan_stereo", **DS.DEFAULT_PARAMS},
-        "ingest": {"impl": "tasks.sparse.ingest:plan_ingest", "max_size": None, "min_images": 1},
+        "ingest": {
+            "impl": "tasks.sparse.ingest:plan_ingest",
+            **defaults(IngestConfig, min_images=1),
+        },
         "stereo": {"impl": "tasks.dense.stereo:plan_sgbm", **SGBM},
         "cache": {"root": str(tmp_path / "cache")},
         "cluster": {"kind": "threads", "workers": 2},

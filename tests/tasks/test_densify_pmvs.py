@@ -15,6 +15,7 @@ from pipeline.taskdef import defaults
 from tasks.core.artifacts import InputError, PointCloud
 from tasks.core.geometry import camera_center, intrinsics, look_at
 from tasks.dense import pmvs as pm
+from tasks.sparse.ingest import IngestConfig
 from tests.tasks.planning import stand_in
 
 W, H = 96, 72
@@ -327,7 +328,10 @@ def _indoor_config(cache: str) -> dict:
     views = {**tasks.sparse.views.DEFAULT_PARAMS, "subset": [f"view_{i:03d}" for i in range(6)]}
     return {
         "dataset": {"impl": "tasks.datasets.indoor:plan_indoor", **scene},
-        "ingest": {"impl": "tasks.sparse.ingest:plan_ingest", "max_size": None, "min_images": 3},
+        "ingest": {
+            "impl": "tasks.sparse.ingest:plan_ingest",
+            **defaults(IngestConfig, min_images=3),
+        },
         "sfm": {"impl": "tasks.sparse.sfm:plan_known_poses", **sfm},
         "views": {"impl": "tasks.sparse.views:plan_views", **views},
         "densify": {"impl": "tasks.dense.pmvs:plan_pmvs", **pm.DEFAULT_PARAMS},

@@ -12,6 +12,7 @@ from tasks.core.artifacts import DepthMap, InputError, SparseModel
 from tasks.core.depth import combine_scales, depth_normals, filter_depth
 from tasks.core.geometry import intrinsics, invert_pose, project, transform
 from tasks.dense import depth_camera as DC
+from tasks.sparse.ingest import IngestConfig
 from tests.tasks.planning import stand_in
 
 W, H = 160, 120
@@ -295,7 +296,10 @@ def test_indoor_scale_from_depth_camera(tmp_path):
             **SC.DEFAULT_PARAMS,
             "n_views": 12,
         },
-        "ingest": {"impl": "tasks.sparse.ingest:plan_ingest", "max_size": None, "min_images": 3},
+        "ingest": {
+            "impl": "tasks.sparse.ingest:plan_ingest",
+            **defaults(IngestConfig, min_images=3),
+        },
         "sfm": {
             "impl": "tasks.sparse.sfm:plan_colmap",
             **SFM.DEFAULT_PARAMS,

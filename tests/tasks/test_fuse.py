@@ -134,6 +134,42 @@ def test_ply_has_normals_and_colours(tmp_path):
     assert np.allclose(np.asarray(pc.colors) * 255, cloud.colors, atol=0.6)
 
 
+def _model_of(maps, cam_from_world) -> SparseModel:
+    """A SparseModel of ``maps``' views (W x H, intrinsics K), all registered."""
+    n = len(maps)
+    return SparseModel(
+        names=[m.name for m in maps],
+        width=[W] * n,
+        height=[H] * n,
+        registered=np.ones(n, bool),
+        K=np.repeat(K[None], n, 0),
+        dist=np.zeros((n, 4)),
+        cam_from_world=np.asarray(cam_from_world),
+    )
+
+
+def test_a_fusion_of_no_points_stops_the_run():
+    """fuse.points of maps that give no point fails with the reason, not an empty cloud that
+    the mesh stage would trip over."""
+    from tasks.core.artifacts import ViewSelection
+
+    maps, _, poses = views_of_plane()
+    model = _model_of(maps, np.stack(poses))
+    selection = ViewSelection(names=model.names)
+    assert len(fuse.points_task(params_of(), maps, [], model, selection).points_xyz) > 1000
+    with pytest.raises(
+        InputError,
+        match=r"^fuse\.points: the depth maps fused into 0 points: no pixel of the 3 of 3 depth "
+        r"maps that hold depth is agreed on by fuse\.min_views=4 maps within "
+        r"fuse\.max_rel_depth=0\.01",
+    ):
+        fuse.points_task(params_of(min_views=4), maps, [], model, selection)  # 3 maps: never 4
+    for dm in maps:
+        dm.depth_z_m = np.full_like(dm.depth_z_m, np.nan)
+    with pytest.raises(InputError, match=r"0 points: none of the 3 depth maps holds any depth"):
+        fuse.points_task(params_of(), maps, [], model, selection)
+
+
 def test_dense_metrics_in_metres_after_alignment():
     """A model frame at scale 0.5 of the ground truth: distances come out in metres."""
     maps, colours, poses = views_of_plane()
@@ -145,15 +181,7 @@ def test_dense_metrics_in_metres_after_alignment():
         dm.units = "model"
     cloud = fuse.fuse_depth_maps(maps, colours, params_of())
     n = len(poses)
-    model = SparseModel(
-        names=[m.name for m in maps],
-        width=[W] * n,
-        height=[H] * n,
-        registered=np.ones(n, bool),
-        K=np.repeat(K[None], n, 0),
-        dist=np.zeros((n, 4)),
-        cam_from_world=model_poses,
-    )
+    model = _model_of(maps, model_poses)
     verts = np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]], np.float64)
     faces = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
     meta = DatasetMeta(

@@ -146,6 +146,20 @@ def test_points_in_front_of_the_mvs_surface_are_dropped(scene):
     assert viol.tolist() == [3, 0]  # in front of the plane in all three maps; behind: none
 
 
+def _model_of(ps, names) -> SparseModel:
+    """The MVS cameras of the ``scene`` fixture's three views, all registered."""
+    n = len(names)
+    return SparseModel(
+        names=names,
+        width=[160] * n,
+        height=[120] * n,
+        registered=np.ones(n, bool),
+        K=np.stack([K_MVS] * n),
+        dist=np.zeros((n, 4)),
+        cam_from_world=np.stack(ps),
+    )
+
+
 def test_held_out_views_give_no_auxiliary_points(scene):
     """Only the frames of views in ``selection.used`` are fused: a held-out view's depth
     camera frame must not put its geometry into the cloud (it is evaluated against it)."""
@@ -153,15 +167,7 @@ def test_held_out_views_give_no_auxiliary_points(scene):
 
     ps, mvs_maps, mvs, dc_maps = scene
     names = [f"v{k}" for k in range(3)]
-    model = SparseModel(
-        names=names,
-        width=[160] * 3,
-        height=[120] * 3,
-        registered=np.ones(3, bool),
-        K=np.stack([K_MVS] * 3),
-        dist=np.zeros((3, 4)),
-        cam_from_world=np.stack(ps),
-    )
+    model = _model_of(ps, names)
 
     def run(used, held):
         sel = ViewSelection(names=names, used=np.array(used), held_out=np.array(held))
@@ -185,6 +191,32 @@ def test_held_out_views_give_no_auxiliary_points(scene):
     sel = ViewSelection(names=names, used=np.array([True, True, False]))
     kept, dropped = FH.used_view_maps(dc_maps + [plane_map(ps[0], K_DC, 8, 6, name="x")], sel)
     assert [m.name for m in kept] == ["v0", "v1"] and dropped == 2  # v2 and a stranger
+
+
+def test_a_hybrid_cloud_of_no_points_stops_the_run(scene):
+    """No MVS point and one depth-camera frame (alone it is not consistent): fuse.hybrid
+    fails with the reason instead of handing an empty cloud on."""
+    from tasks.core.artifacts import ViewSelection
+
+    ps, mvs_maps, _, dc_maps = scene
+    names = [f"v{k}" for k in range(3)]
+    model = _model_of(ps, names)
+    empty = PointCloud(points_xyz=np.zeros((0, 3), np.float32), names=names, units="m")
+    with pytest.raises(
+        InputError,
+        match=r"^fuse\.hybrid: the fused cloud has 0 points: the MVS cloud is empty, and none "
+        r"of the 1 depth-camera / stereo maps in use gave a consistent point "
+        r"\(fuse\.aux_min_views=2 must agree",
+    ):
+        FH.hybrid_task(
+            task_params(FH.hybrid_task),
+            empty,
+            mvs_maps,
+            [],
+            model,
+            ViewSelection(names=names),
+            frames=dc_maps[:1],
+        )
 
 
 def test_mvs_points_the_depth_camera_sees_through_are_dropped(scene):

@@ -105,6 +105,27 @@ def test_chunk_and_surface_tasks(tmp_path):
     assert len(mesh.triangles) == len(surf.faces)
 
 
+def test_a_tsdf_without_surface_stops_the_run():
+    empty = F.grid_state(F.new_grid(0.01, 8, 200), 0.01, 8)
+    empty.frames = ["f0", "f1"]
+    with pytest.raises(
+        InputError,
+        match=r"^fuse\.tsdf: the TSDF fused into 0 points: none of the 2 depth frames put any "
+        r"depth into the grid",
+    ):
+        F.surface_task(task_params(F.surface_task), empty)
+    vbg = F.new_grid(0.01, 8, 200)
+    F.integrate_frames(vbg, _sphere_frames(), PARAMS)  # a voxel is seen by 8 frames at most
+    seen = F.grid_state(vbg, 0.01, 8)
+    seen.frames = [f"f{i}" for i in range(8)]
+    with pytest.raises(
+        InputError,
+        match=r"blocks the 8 frames touched hold no surface with fuse\.weight_threshold=9",
+    ):
+        F.surface_task(task_params(F.surface_task, weight_threshold=9.0), seen)
+    assert len(F.surface_task(task_params(F.surface_task), seen).points) > 0
+
+
 def _section(module, stage: str, option: str, **overrides) -> dict:
     """A stage's config section as a run composes it: ``impl`` and its schema's defaults."""
     schema = module.CONFIGS[(stage, option)]

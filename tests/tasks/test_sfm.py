@@ -27,6 +27,7 @@ from tasks.core.geometry import camera_center, compose, intrinsics, look_at, pro
 from tasks.io import colmap_text as ct
 from tasks.io.ply import read_ply
 from tasks.sparse import sfm
+from tasks.sparse.ingest import IngestConfig
 
 SFM = defaults(sfm.ColmapSfmConfig)  # every sfm value, as a run passes them
 
@@ -368,6 +369,42 @@ def test_image_pairs():
         pairs(3, method="vocab")
 
 
+def test_map_task_with_fewer_than_three_registered_views_stops_the_run():
+    """Three views without a verified match: the mapper finds no model, and sfm.map stops
+    the run saying how many registered of how many and what to do (not exit 0 with an
+    empty model)."""
+    names = ["a", "b", "c"]
+    feats = [sfm.Features(name=n, width=64, height=48) for n in names]
+    images = [ImageArtifact(name=n, source="file", ok=True, rgb=_texture(64, 48)) for n in names]
+    with pytest.raises(
+        InputError,
+        match=r"^sfm: only 0 of 3 views registered, at least 3 are needed to go on \(0 view "
+        r"pairs with 15 or more verified matches; incremental mapping found no model",
+    ) as err:
+        sfm._map_task(
+            only(sfm.MAP_KEYS), feats, sfm.Matches(names=names), meta_for(names, (64, 48)), images
+        )
+    assert "sfm.init_min_num_inliers=100" in str(err.value)  # the advice quotes the values
+    # A model of 2 of 5 views (a pair of 40 verified matches) is no reconstruction either.
+    model = SparseModel(
+        names=list("vwxyz"),
+        width=[64] * 5,
+        height=[48] * 5,
+        registered=np.array([True, True, False, False, False]),
+        notes=["views left out of the model (3): x, y, z"],
+    )
+    matches = sfm.Matches(
+        names=list("vwxyz"),
+        pair_ids=np.array([[0, 1]], np.int32),
+        offsets=np.array([0, 40], np.int64),
+        inliers=np.zeros((40, 2), np.uint32),
+    )
+    with pytest.raises(InputError, match=r"only 2 of 5 views registered.*x, y, z\)\. The photos"):
+        sfm.require_registered_views(model, matches, only(sfm.MAP_KEYS))
+    model.registered[2] = True
+    sfm.require_registered_views(model, matches, only(sfm.MAP_KEYS))  # 3 of 5: goes on
+
+
 def test_triangulate_needs_poses():
     f = sfm.Features(name="a", width=10, height=10)
     with pytest.raises(InputError, match="known poses"):
@@ -397,7 +434,10 @@ def _sfm_graph(option="colmap", **sfm_values):
     scene = indoor.resolve_params({"n_views": 3, "width": 64, "height": 48, "texture_size": 16})
     config = {
         "dataset": {"impl": "tasks.datasets.indoor:plan_indoor", **scene},
-        "ingest": {"impl": "tasks.sparse.ingest:plan_ingest", "max_size": None, "min_images": 3},
+        "ingest": {
+            "impl": "tasks.sparse.ingest:plan_ingest",
+            **defaults(IngestConfig, min_images=3),
+        },
         "sfm": {"impl": f"tasks.sparse.sfm:plan_{option}", **SFM, **sfm_values},
     }
     g = GraphBuilder(config=config)

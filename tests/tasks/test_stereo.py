@@ -13,6 +13,7 @@ from pipeline.taskdef import defaults
 from tasks.core.artifacts import InputError
 from tasks.datasets import indoor as SC
 from tasks.dense import stereo as S
+from tasks.sparse.ingest import IngestConfig
 from tests.conftest import DATA, needs_data
 from tests.tasks.planning import stand_in
 
@@ -224,7 +225,10 @@ def test_pipeline_on_the_indoor_scene(tmp_path):
             "impl": "tasks.datasets.indoor:plan_indoor",
             **{**SC.DEFAULT_PARAMS, **small, "texture_size": 128},
         },
-        "ingest": {"impl": "tasks.sparse.ingest:plan_ingest", "max_size": None, "min_images": 1},
+        "ingest": {
+            "impl": "tasks.sparse.ingest:plan_ingest",
+            **defaults(IngestConfig, min_images=1),
+        },
         "stereo": {"impl": "tasks.dense.stereo:plan_sgbm", **S.DEFAULT_PARAMS},
         "cache": {"root": str(tmp_path / "cache")},
         "cluster": {"kind": "threads", "workers": 2},
