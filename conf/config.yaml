@@ -19,8 +19,9 @@ defaults:
   - _self_
 
 dry_run: false
+keep_going: false        # true: run every task whose inputs succeeded, report all failures
 cache:
-  root: outputs/cache
+  root: outputs/cache    # a folder, or s3://bucket/prefix (pip install -e '.[s3]')
 
 hydra:
   run:

@@ -30,14 +30,21 @@ class RunError(Exception):
     """A run could not complete; the message is meant for the user."""
 
 
+class SweepPointFailed(Exception):
+    """One point of a ``keep_going`` sweep failed (its paragraph is in its run folder)."""
+
+
 def write_json(path: Path, data) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=False, allow_nan=True, default=str))
     tmp.replace(path)
 
 
-def collect_exports(g: GraphBuilder, store: Store, run_dir: Path) -> tuple[dict, dict, dict]:
-    """Write every export and merge every Metrics artifact.
+def collect_exports(
+    g: GraphBuilder, store: Store, run_dir: Path, skip: set[str] = frozenset()
+) -> tuple[dict, dict, dict]:
+    """Write every export and merge every Metrics artifact (but those of the keys in
+    ``skip``: tasks that failed or did not run in a ``keep_going`` run).
 
     Returns (exports {name: relative path}, metrics, export_stages {name: stage that exported
     it}); the report groups the exports by stage.
@@ -47,7 +54,7 @@ def collect_exports(g: GraphBuilder, store: Store, run_dir: Path) -> tuple[dict,
     metrics: dict[str, float] = {}
     stages: dict[str, str] = {}
     for key, node in g.nodes.items():
-        if node.exports is None:
+        if node.exports is None or key in skip:
             continue
         artifact = store.read(key)
         if isinstance(artifact, Metrics):
@@ -92,7 +99,9 @@ def _link_latest(run_dir: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def _record_tasks(manifest: dict, g: GraphBuilder, store: Store, records: dict, failure) -> None:
+def _record_tasks(
+    manifest: dict, g: GraphBuilder, store: Store, records: dict, failure=None
+) -> None:
     """``manifest["tasks"]``: every planned task with its status (computed, cached, failed,
     not run) and seconds; ``records`` from the run, plus what ran while planning."""
     records = dict(records)
@@ -104,6 +113,9 @@ def _record_tasks(manifest: dict, g: GraphBuilder, store: Store, records: dict, 
         entry = {"name": node.label, "task": node.name, "stage": node.stage, "key": key}
         if rec is not None:
             entry.update(status=rec["status"], seconds=round(rec["seconds"], 4))
+            if rec["status"] == "waited":  # computed by another run meanwhile
+                entry["seconds_waited"] = entry.pop("seconds")
+                entry["seconds"] = 0.0
         elif store.exists(key):
             entry.update(status="cached", seconds=0.0)
         else:
@@ -113,14 +125,42 @@ def _record_tasks(manifest: dict, g: GraphBuilder, store: Store, records: dict, 
         manifest["tasks"].append(entry)
 
 
-def _write_failure(run_dir: Path, manifest: dict, failure: TaskFailed, t0: float) -> None:
-    """error.log (the traceback), report.html and run.json (with the paragraph) of a failure."""
-    (run_dir / "error.log").write_text(failure.tb)
-    manifest["error"] = failure.paragraph()
+def _write_failure(run_dir: Path, manifest: dict, failures, t0: float) -> str:
+    """error.log (the tracebacks), report.html and run.json (with the paragraphs) of a run
+    that failed; returns the message for the user (one paragraph per failed task)."""
+    failures = [failures] if isinstance(failures, TaskFailed) else list(failures)
+    paragraphs = [f.paragraph() for f in failures]
+    message = "\n\n".join(paragraphs)
+    if len(failures) > 1:
+        not_run = sum(t["status"] == "not run" for t in manifest["tasks"])
+        message += f"\n\n{len(failures)} tasks failed; {not_run} depending on them did not run."
+    manifest["error"] = message
+    if len(failures) > 1:
+        manifest["errors"] = paragraphs
     manifest["seconds"] = round(time.perf_counter() - t0, 3)
-    if write_run_report(run_dir, manifest):
-        manifest["exports"]["report"] = "report.html"
-    write_json(run_dir / "run.json", manifest)
+    try:
+        (run_dir / "error.log").write_text(
+            "\n".join(f"{f.label} ({f.key}):\n{f.tb}" for f in failures)
+            if len(failures) > 1
+            else failures[0].tb
+        )
+        if write_run_report(run_dir, manifest):
+            manifest["exports"]["report"] = "report.html"
+        write_json(run_dir / "run.json", manifest)
+    except OSError as exc:
+        message += f"\n\n(The run folder {run_dir} could not be written: {exc}.)"
+    return message
+
+
+def _finish_run_folder(run_dir: Path, manifest: dict) -> None:
+    try:
+        write_json(run_dir / "run.json", manifest)
+    except OSError as exc:  # e.g. the disk is full: the results themselves are in the cache
+        raise RunError(
+            f"{run_dir / 'run.json'}: cannot write the run record ({exc.strerror or exc}). "
+            "Every result computed is in the cache; free space and run the same command "
+            "again (it computes nothing twice)."
+        ) from exc
 
 
 def run(config: dict, run_dir: Path) -> dict:
@@ -140,7 +180,7 @@ def run(config: dict, run_dir: Path) -> dict:
     holder: dict = {}
 
     def executor(nodes):  # runs data-dependent parts of the plan while planning
-        return run_graph(holder["g"], store, cluster, nodes)
+        return run_graph(holder["g"], store, cluster, nodes, cache=config["cache"])
 
     try:
         g = GraphBuilder(config=config, executor=None if dry else executor, store=store)
@@ -155,8 +195,7 @@ def run(config: dict, run_dir: Path) -> dict:
     except TaskFailed as exc:  # a task the plan depends on (g.value) failed while planning
         manifest = {"tasks": [], "exports": {}, "config": config}
         _record_tasks(manifest, holder["g"], store, {}, exc)
-        _write_failure(run_dir, manifest, exc, t0)
-        raise RunError(exc.paragraph()) from exc
+        raise RunError(_write_failure(run_dir, manifest, exc, t0)) from exc
     plan_seconds = time.perf_counter() - t0
     log.info("planned %d tasks in %.2f s (cache: %s)", len(g.nodes), plan_seconds, store.url)
 
@@ -173,36 +212,50 @@ def run(config: dict, run_dir: Path) -> dict:
         return manifest
 
     manifest = {"tasks": [], "exports": {}, "config": config}
-    failure = None
+    keep_going = bool(config.get("keep_going"))
+    failures: list[TaskFailed] = []
     try:
-        records = run_graph(g, store, cluster)
+        records = run_graph(g, store, cluster, cache=config["cache"], keep_going=keep_going)
     except TaskFailed as exc:
-        failure = exc
+        failures = [exc]
         records = {}
-    _record_tasks(manifest, g, store, records, failure)
-    if failure is not None:
-        _write_failure(run_dir, manifest, failure, t0)
-        raise RunError(failure.paragraph())
+    failures += [r["failure"] for r in records.values() if r.get("status") == "failed"]
+    _record_tasks(manifest, g, store, records, failures[0] if failures else None)
+    store.record_run(run_dir.name, [t["key"] for t in manifest["tasks"]])
+    if failures and not keep_going:
+        raise RunError(_write_failure(run_dir, manifest, failures, t0))
 
-    exports, metrics, export_stages = collect_exports(g, store, run_dir)
-    if metrics:
-        write_json(run_dir / "metrics.json", dict(sorted(metrics.items())))
-        exports["metrics"] = "metrics.json"
-        export_stages["metrics"] = ""
+    skip = {t["key"] for t in manifest["tasks"] if t["status"] in ("failed", "not run")}
+    try:
+        exports, metrics, export_stages = collect_exports(g, store, run_dir, skip)
+        if metrics:
+            write_json(run_dir / "metrics.json", dict(sorted(metrics.items())))
+            exports["metrics"] = "metrics.json"
+            export_stages["metrics"] = ""
+    except OSError as exc:  # e.g. the disk is full
+        raise RunError(
+            f"{exc.filename or run_dir}: cannot write the run's exports ({exc.strerror or exc}). "
+            "Every result computed is in the cache; free space and run the same command "
+            "again (it computes nothing twice)."
+        ) from exc
     manifest["exports"] = exports
     manifest["export_stages"] = export_stages
     manifest["seconds"] = round(time.perf_counter() - t0, 3)
+    if failures:  # keep_going: what succeeded is exported, then every failure is reported
+        raise RunError(_write_failure(run_dir, manifest, failures, t0))
     if write_run_report(run_dir, manifest):
         exports["report"] = "report.html"
         export_stages["report"] = ""
-    write_json(run_dir / "run.json", manifest)
+    _finish_run_folder(run_dir, manifest)
     _link_latest(run_dir)
     n_computed = sum(t["status"] == "computed" for t in manifest["tasks"])
+    n_waited = sum(t["status"] == "waited" for t in manifest["tasks"])
     log.info(
-        "%d tasks (%d computed, %d cached) in %.1f s; run folder: %s",
+        "%d tasks (%d computed, %d cached%s) in %.1f s; run folder: %s",
         len(manifest["tasks"]),
         n_computed,
-        len(manifest["tasks"]) - n_computed,
+        len(manifest["tasks"]) - n_computed - n_waited,
+        f", {n_waited} computed by another run meanwhile" if n_waited else "",
         manifest["seconds"],
         run_dir,
     )
@@ -212,6 +265,7 @@ def run(config: dict, run_dir: Path) -> dict:
 def _hydra_main() -> None:
     import hydra
     from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
     from omegaconf import DictConfig, OmegaConf
 
     from pipeline.config import register
@@ -226,6 +280,10 @@ def _hydra_main() -> None:
             run(config, run_dir)
         except RunError as exc:
             log.error("%s", exc)
+            if config.get("keep_going") and HydraConfig.get().mode == RunMode.MULTIRUN:
+                # An exception, not an exit: Hydra marks this point failed, runs the other
+                # points, then ends the sweep with exit status 1.
+                raise SweepPointFailed(f"{run_dir}: {exc}") from None
             sys.exit(1)
         except KeyboardInterrupt:
             log.error("interrupted; completed results stay in the cache, re-run to resume")

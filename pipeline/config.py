@@ -30,7 +30,16 @@ NOT_STAGES = ("experiment", "cluster", "hydra")
 @dataclass
 class CacheConfig:
     root: str = "outputs/cache"
-    """Where results are stored: a local folder or an fsspec URL shared by all workers."""
+    """Where results are stored: a local folder or an fsspec URL shared by all workers
+    (``s3://bucket/prefix``: endpoint and credentials from AWS_ENDPOINT_URL,
+    AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY)."""
+    lease_ttl_s: float = 60.0
+    """Object stores: a lease whose holder has not renewed it for this long (seconds, by the
+    waiter's clock) is taken over.  Local caches need none: the kernel frees a dead holder's
+    lock at once."""
+    lease_wait_s: Any = None
+    """Seconds to wait for a task another run is computing before computing it here too;
+    None: as long as that run is alive."""
 
 
 @dataclass
@@ -92,6 +101,7 @@ def run_config_schema(stages) -> type:
         ("cache", CacheConfig, dataclasses.field(default_factory=CacheConfig)),
         ("cluster", ClusterConfig, dataclasses.field(default_factory=ClusterConfig)),
         ("dry_run", bool, dataclasses.field(default=False)),
+        ("keep_going", bool, dataclasses.field(default=False)),
         ("experiment", Any, dataclasses.field(default=None)),
     ]
     return dataclasses.make_dataclass("RunConfig", fields)

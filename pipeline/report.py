@@ -285,6 +285,7 @@ figcaption { font-size: 12px; color: var(--muted); margin-top: 4px; word-break: 
 .badge { display: inline-block; padding: 0 7px; border-radius: 9px; font-size: 12px; }
 .computed { background: #dbeedd; color: #1f5d27; }
 .cached { background: #e3ebf5; color: #1f4f80; }
+.waited { background: #efe7f7; color: #553a7a; }
 .failed { background: #f6d6d6; color: #8a1c1c; }
 .notrun, .running { background: #eeeeee; color: #555; }
 .finished { background: #dbeedd; color: #1f5d27; }
@@ -442,7 +443,7 @@ def _tasks_html(tasks: list[dict]) -> str:
         st = t.get("status", "?")
         s[st] = s.get(st, 0) + 1
         s["seconds"] += float(t.get("seconds") or 0.0)
-    statuses = ["computed", "cached", "failed", "not run"]
+    statuses = ["computed", "cached", "waited", "failed", "not run"]
     rows = [
         [stage, s["n"], *[s.get(st, 0) for st in statuses], s["seconds"]]
         for stage, s in by_stage.items()
@@ -515,6 +516,7 @@ def render_run(content: RunContent, sweep_html: str = "") -> str:
     failed = "error" in man
     n_computed = sum(t.get("status") == "computed" for t in tasks)
     n_cached = sum(t.get("status") == "cached" for t in tasks)
+    n_waited = sum(t.get("status") == "waited" for t in tasks)
     in_sweep = bool(sweep_html)
     name = content.run_dir.name
     title = f"Run report: {content.run_dir.parent.name + '/' if in_sweep else ''}{name}"
@@ -524,7 +526,11 @@ def render_run(content: RunContent, sweep_html: str = "") -> str:
         ["run folder", str(content.run_dir)],
         ["experiment", config.get("experiment", "")],
         ["wall time", f"{man['seconds']:.1f} s" if "seconds" in man else "-"],
-        ["tasks", f"{len(tasks)} ({n_computed} computed, {n_cached} from the cache)"],
+        [
+            "tasks",
+            f"{len(tasks)} ({n_computed} computed, {n_cached} from the cache"
+            + (f", {n_waited} computed by another run meanwhile)" if n_waited else ")"),
+        ],
         ["cache", (config.get("cache") or {}).get("root", "")],
         ["report written", time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())],
     ]

@@ -12,6 +12,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import logging
+import os
 import threading
 import time
 import traceback
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 from pipeline.artifacts import InputError
 from pipeline.env import apply_task_environment
 from pipeline.graph import GraphBuilder, Node
+from pipeline.leases import acquire_or_wait
 from pipeline.store import Store
 from pipeline.taskdef import Params
 
@@ -68,17 +70,45 @@ class TaskSpec:
     store_url: str
     index_entry: dict
     library_threads: int | None = 1  # cluster.library_threads
+    lease_ttl_s: float = 60.0  # cache.lease_ttl_s
+    lease_wait_s: float | None = None  # cache.lease_wait_s
+    keep_going: bool = False  # keep_going: a failure becomes a record, not an exception
+    cache_id: str = ""  # the cache root's CACHE_ID, as the planning process saw it
 
 
 _stores: dict[str, Store] = {}
 _stores_lock = threading.Lock()
 
 
-def _store(url: str) -> Store:
+def _store(url: str, cache_id: str = "") -> Store:
+    """The process's Store for ``url``; on first use, checks that this process (a worker on
+    another machine, perhaps) sees the same cache as the run's planner."""
     with _stores_lock:
         if url not in _stores:
+            if cache_id:
+                problem = Store.problem_seeing(url, cache_id)
+                if problem:
+                    raise CacheNotVisible(url, problem)
             _stores[url] = Store(url)
         return _stores[url]
+
+
+class CacheNotVisible(Exception):
+    """A worker does not see the run's cache root (picklable)."""
+
+    def __init__(self, url: str, problem: str):
+        super().__init__(url, problem)
+        self.url, self.problem = url, problem
+
+    def __str__(self) -> str:
+        import socket
+
+        return (
+            f"this worker ({socket.gethostname()}, process {os.getpid()}) does not see the "
+            f"cache root {self.url}: {self.problem}. Every worker must see the same cache: a "
+            "folder on a file system all of them mount at that path, or an object store "
+            "(cache.root=s3://bucket/prefix)."
+        )
 
 
 def _ensure_logging() -> None:
@@ -107,13 +137,58 @@ def _progress_fn(label: str):
     return progress
 
 
-def execute(spec: TaskSpec, *_upstream_records) -> dict:
-    """Run one task unless its result is in the store; return its record."""
+def execute(spec: TaskSpec, *upstream_records) -> dict:
+    """Run one task unless its result is in the store; return its record.
+
+    Records: ``{"key", "status", "seconds"}`` with status ``computed``, ``cached`` or
+    ``waited`` (another run computed it while this one waited on its lease).  With
+    ``keep_going`` a failure is returned as status ``failed`` with the :class:`TaskFailed`
+    under ``"failure"``, and a task whose inputs failed returns ``not run`` without running.
+    """
+    if not spec.keep_going:
+        return _execute(spec)
+    if any(r.get("status") in ("failed", "not run") for r in upstream_records if r):
+        return {"key": spec.key, "status": "not run", "seconds": 0.0}
+    try:
+        return _execute(spec)
+    except TaskFailed as exc:
+        log.error("%s (keep_going: the tasks that do not need it go on)", exc.paragraph())
+        return {"key": spec.key, "status": "failed", "seconds": 0.0, "failure": exc}
+
+
+def _execute(spec: TaskSpec) -> dict:
     _ensure_logging()
-    store = _store(spec.store_url)
+    try:
+        store = _store(spec.store_url, spec.cache_id)
+    except CacheNotVisible as exc:
+        raise TaskFailed(spec.label, spec.key, spec.describes, str(exc), True, "") from None
     if store.exists(spec.key):
         log.info("cache hit %s", spec.key)
         return {"key": spec.key, "status": "cached", "seconds": 0.0}
+    try:
+        lease, waited = acquire_or_wait(
+            store, spec.key, spec.label, spec.lease_ttl_s, spec.lease_wait_s
+        )
+    except OSError as exc:
+        raise TaskFailed(
+            spec.label,
+            spec.key,
+            spec.describes,
+            f"cannot take the lease on this task in the cache ({type(exc).__name__}: {exc}; "
+            f"cache: {store.url})",
+            True,
+            traceback.format_exc(),
+        ) from None
+    if lease is None:
+        log.info("%s was computed by another run while this one waited %.1f s", spec.label, waited)
+        return {"key": spec.key, "status": "waited", "seconds": waited}
+    try:
+        return _compute(spec, store)
+    finally:
+        lease.release()
+
+
+def _compute(spec: TaskSpec, store: Store) -> dict:
     log.info("computing %s", spec.key)
     _import_task_package(spec.fn)
     apply_task_environment(spec.library_threads)
@@ -183,8 +258,15 @@ def index_entry(node: Node, g: GraphBuilder) -> dict:
 
 
 def specs(
-    g: GraphBuilder, store: Store, nodes: list[Node], library_threads: int | None = 1
+    g: GraphBuilder,
+    store: Store,
+    nodes: list[Node],
+    library_threads: int | None = 1,
+    cache: dict | None = None,
+    keep_going: bool = False,
 ) -> dict[str, TaskSpec]:
+    cache = cache or {}
+    ttl = cache.get("lease_ttl_s")
     out = {}
     for node in nodes:
         key = node.key
@@ -201,26 +283,42 @@ def specs(
             store_url=store.url,
             index_entry=index_entry(node, g),
             library_threads=library_threads,
+            lease_ttl_s=60.0 if ttl is None else float(ttl),
+            lease_wait_s=cache.get("lease_wait_s"),
+            keep_going=keep_going,
+            cache_id=store.cache_id,
         )
     return out
 
 
 def dask_graph(
-    g: GraphBuilder, store: Store, nodes: list[Node] | None = None, library_threads: int | None = 1
+    g: GraphBuilder,
+    store: Store,
+    nodes: list[Node] | None = None,
+    library_threads: int | None = 1,
+    cache: dict | None = None,
+    keep_going: bool = False,
 ) -> dict:
     nodes = list(g.nodes.values()) if nodes is None else nodes
-    sp = specs(g, store, nodes, library_threads)
+    sp = specs(g, store, nodes, library_threads, cache, keep_going)
     return {node.key: (execute, sp[node.key], *[u.key for u in node.upstream()]) for node in nodes}
 
 
 def run_graph(
-    g: GraphBuilder, store: Store, cluster: dict, nodes: list[Node] | None = None
+    g: GraphBuilder,
+    store: Store,
+    cluster: dict,
+    nodes: list[Node] | None = None,
+    cache: dict | None = None,
+    keep_going: bool = False,
 ) -> dict[str, dict]:
     """Execute ``nodes`` (default: all, in a closed sub-graph); return records by key.
 
-    Raises TaskFailed on the first failure.
+    Raises TaskFailed on the first failure; with ``keep_going`` runs every task whose inputs
+    succeeded and returns the failures as records (status ``failed``, see :func:`execute`).
+    ``cache`` is the config's cache section (lease settings).
     """
-    dsk = dask_graph(g, store, nodes, cluster.get("library_threads", 1))
+    dsk = dask_graph(g, store, nodes, cluster.get("library_threads", 1), cache, keep_going)
     keys = list(dsk)
     total = len(keys)
     if not keys:
@@ -235,8 +333,9 @@ def run_graph(
         class _Progress(Callback):
             def _posttask(self, key, result, dsk_, state, worker_id):
                 done[0] += 1
-                if result and result.get("status") == "computed":
-                    log.info("[%d/%d tasks] %s computed", done[0], total, g.nodes[key].label)
+                status = (result or {}).get("status")
+                if status in ("computed", "waited", "failed"):
+                    log.info("[%d/%d tasks] %s %s", done[0], total, g.nodes[key].label, status)
 
         workers = cluster.get("workers")
         with _Progress():

@@ -4,6 +4,9 @@ Layout under ``cache.root`` (a local path or an fsspec URL)::
 
     results/<task name>/<key>.zarr     published results (arrays + attributes)
     tmp/<key>.<uuid>.zarr              results being written (local backend)
+    quarantine/                        result folders found without their completion record
+    leases/<key>.lease                 who is computing a key now (:mod:`pipeline.leases`)
+    runs/<time>-<id>.json              which keys each finished run used (``gc``'s evidence)
     index/<task name>/<label hash>.json  what was last computed for a task label (dry-run reasons)
 
 Publishing is atomic, so a half-written result is never read:
@@ -14,10 +17,16 @@ Publishing is atomic, so a half-written result is never read:
   without one (copied by hand, damaged) is moved aside to ``quarantine/`` with a warning
   naming it, and the task is computed again.  A rename onto an existing result fails, and
   the loser of a race deletes its own copy (both were complete and equal by key).
-* other fsspec file systems (no atomic directory rename): the group is written under a unique
-  name ``results/<name>/<key>.<uuid>.zarr`` and published by writing the one small marker
-  file ``results/<name>/<key>.ref`` naming it, as a single put.  A reader follows the marker;
-  a group without a marker is never read.
+* object stores and other fsspec file systems (no atomic directory rename): the group is
+  written under a unique name ``results/<name>/<key>.<uuid>.zarr`` and published by writing
+  the one small marker object ``results/<name>/<key>.ref`` naming it, as a single
+  *conditional* put (S3's ``If-None-Match: *``, through s3fs's ``mode="create"``): of two
+  writers exactly one creates the marker.  The writer then reads the marker back; a writer
+  whose copy the marker does not name has lost, deletes its own copy and uses the winner's.
+  A reader follows the marker, which is one object written whole, so it never sees a
+  half-written reference, and a group without a marker is never read.  (File systems whose
+  ``pipe_file(mode="create")`` is check-then-put, such as ``memory://``, still end with one
+  marker and every loser's copy deleted, by the read-back.)
 
 Every group carries ``attrs["pipeline"]`` with the artifact's registered type name and format
 version (:mod:`pipeline.artifacts`; never its module path, so moving a class orphans
@@ -28,11 +37,14 @@ Zarr (zarr-python 3) does the array I/O; the publish protocol is ours (zarr has 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import logging
 import os
 import shutil
+import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +56,7 @@ log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 2  # 2: registered type names and the COMPLETE record
 COMPLETE = "COMPLETE"
+CACHE_ID = "CACHE_ID"
 
 
 class StoreError(Exception):
@@ -158,6 +171,12 @@ def _read_group(zstore, where: str) -> tuple[Artifact, dict]:
     return cls(**kwargs), json.loads(meta["info"])
 
 
+def _tree_bytes(path: Path) -> int:
+    if path.is_file() or path.is_symlink():
+        return path.lstat().st_size
+    return sum((Path(d) / f).lstat().st_size for d, _, files in os.walk(path) for f in files)
+
+
 class Store:
     """Content-addressed results under ``root`` (local path or fsspec URL)."""
 
@@ -179,16 +198,80 @@ class Store:
             import fsspec
 
             self.stat_cache = None
-            self.fs, self.base = fsspec.core.url_to_fs(root)
+            self.protocol = root.split("://", 1)[0]
+            # Endpoint and credentials come from the environment (AWS_ENDPOINT_URL,
+            # AWS_ACCESS_KEY_ID, ...), so that every worker process finds them the same way.
+            try:
+                self.fs, self.base = fsspec.core.url_to_fs(root)
+            except ImportError as exc:
+                raise StoreError(
+                    f"cache.root={root}: {exc} (install the s3 extra: pip install -e '.[s3]')"
+                ) from exc
             self.base = self.base.rstrip("/")
-            # zarr's FsspecStore needs an async file system; wrap sync ones (memory, sftp...).
-            if self.fs.async_impl:
-                self.afs = self.fs
-            else:
-                from fsspec.implementations.asyn_wrapper import AsyncFileSystemWrapper
-
-                self.afs = AsyncFileSystemWrapper(self.fs, asynchronous=True)
             self.fs.makedirs(f"{self.base}/results", exist_ok=True)
+
+    def _zarr_remote(self, path: str, read_only: bool):
+        """A zarr store on the object store: an async file system of zarr's own (an fs made
+        for synchronous calls cannot run in zarr's event loop)."""
+        return zarr.storage.FsspecStore.from_url(f"{self.protocol}://{path}", read_only=read_only)
+
+    def _fresh(self, path: str) -> None:
+        # Another process may have written it since this file system listed its folder.
+        self.fs.invalidate_cache(path)
+
+    # -- identity: does a worker see the same cache? -------------------------------------
+    @property
+    def cache_id(self) -> str:
+        """A random id written once at the cache root (``CACHE_ID``); a worker that reads
+        another id, or none, is not looking at this cache."""
+        if getattr(self, "_cache_id", None):
+            return self._cache_id
+        new = uuid.uuid4().hex
+        if self.is_local:
+            path = self.root / CACHE_ID
+            try:
+                fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+                with os.fdopen(fd, "w") as f:
+                    f.write(new)
+            except FileExistsError:
+                pass
+            for _ in range(50):  # another process may be writing it this instant
+                self._cache_id = path.read_text().strip()
+                if self._cache_id:
+                    break
+                time.sleep(0.01)
+        else:
+            path = f"{self.base}/{CACHE_ID}"
+            try:
+                self.fs.pipe_file(path, new.encode(), mode="create")
+            except (FileExistsError, OSError):
+                pass
+            self._fresh(path)
+            self._cache_id = self.fs.cat_file(path).decode().strip()
+        return self._cache_id
+
+    @staticmethod
+    def problem_seeing(root: str, cache_id: str) -> str | None:
+        """Why this process does not see the cache ``root`` whose id is ``cache_id`` (None
+        when it does).  Creates nothing: a worker must not start an empty cache of its own."""
+        if _is_url(root):
+            import fsspec
+
+            try:
+                fs, base = fsspec.core.url_to_fs(root)
+                fs.invalidate_cache()
+                seen = fs.cat_file(f"{base.rstrip('/')}/{CACHE_ID}").decode().strip()
+            except Exception as exc:
+                return f"cannot read {root}/{CACHE_ID} ({type(exc).__name__}: {exc})"
+        else:
+            path = Path(root[len("file://") :] if root.startswith("file://") else root)
+            try:
+                seen = (path / CACHE_ID).read_text().strip()
+            except OSError as exc:
+                return f"{path / CACHE_ID}: {exc.strerror or exc}"
+        if seen != cache_id:
+            return f"{root} here is another cache (its {CACHE_ID} is {seen}, not {cache_id})"
+        return None
 
     # -- paths ---------------------------------------------------------------------------
     @staticmethod
@@ -219,7 +302,9 @@ class Store:
             if move_aside and path.is_dir():
                 self._quarantine(path)
             return False
-        return self.fs.exists(self._ref_path(key))
+        ref = self._ref_path(key)
+        self._fresh(ref)
+        return self.fs.exists(ref)
 
     def _quarantine(self, path: Path) -> None:
         dest = self.root / "quarantine" / f"{path.name}.{uuid.uuid4().hex[:8]}"
@@ -246,12 +331,17 @@ class Store:
                 raise StoreError(f"{path}: incomplete result (no completion record)")
             return _read_group(zarr.storage.LocalStore(path, read_only=True), str(path))
         ref = self._ref_path(key)
+        target = self._ref_target(ref)
+        if target is None:
+            raise StoreError(f"{ref}: no such result")
+        return _read_group(self._zarr_remote(target, read_only=True), target)
+
+    def _ref_target(self, ref: str) -> str | None:
+        self._fresh(ref)
         try:
-            target = self.fs.cat_file(ref).decode().strip()
-        except FileNotFoundError as exc:
-            raise StoreError(f"{ref}: no such result") from exc
-        zstore = zarr.storage.FsspecStore(self.afs, path=target, read_only=True)
-        return _read_group(zstore, target)
+            return self.fs.cat_file(ref).decode().strip()
+        except FileNotFoundError:
+            return None
 
     # -- writing -------------------------------------------------------------------------
     def write(self, key: str, artifact: Artifact, info: dict | None = None) -> bool:
@@ -287,12 +377,290 @@ class Store:
                 if tmp.exists():
                     shutil.rmtree(tmp, ignore_errors=True)
         target = f"{self.base}/results/{self._task(key)}/{key}.{token}.zarr"
-        _write_group(zarr.storage.FsspecStore(self.afs, path=target), artifact, info)
         ref = self._ref_path(key)
-        if self.fs.exists(ref):
+        try:
+            _write_group(self._zarr_remote(target, read_only=False), artifact, info)
+            try:
+                self.fs.pipe_file(ref, target.encode(), mode="create")
+            except FileExistsError:
+                pass  # another writer's marker is there: the read-back below says so
+            except OSError as exc:
+                # s3fs maps a failed precondition it does not recognise to EINVAL
+                if exc.errno != errno.EINVAL or self._ref_target(ref) is None:
+                    raise
+            won = self._ref_target(ref) == target
+        except BaseException:
+            self._remove_remote(target)
+            raise
+        if not won:
+            self._remove_remote(target)  # the marker names the winner's copy; drop ours
+        return won
+
+    def _remove_remote(self, path: str) -> None:
+        try:
+            self.fs.rm(path, recursive=True)
+        except FileNotFoundError:
+            pass
+        except OSError as exc:  # left for `python -m pipeline.cache gc`
+            log.warning("could not delete %s (%s); gc removes it later", path, exc)
+
+    # -- leases (pipeline/leases.py decides; these are the backend's primitives) ----------
+    def _lease_path(self, key: str) -> str:
+        if self.is_local:
+            return str(self.root / "leases" / f"{key}.lease")
+        return f"{self.base}/leases/{key}.lease"
+
+    def try_lease(self, key: str, holder: str):
+        """Take the lease on ``key`` for ``holder``, or return None if another holds it.
+
+        Locally the lease is an exclusive ``flock`` on ``leases/<key>.lease``, held through an
+        open file: the kernel releases it when the holder's process ends, however it ends, so
+        a dead holder never blocks anyone.  On an object store it is the object
+        ``leases/<key>.lease``, created by a conditional put and kept fresh by the holder's
+        heartbeat (:meth:`renew_lease`); returns an opaque handle for :meth:`release_lease`.
+        """
+        path = self._lease_path(key)
+        body = json.dumps({"holder": holder, "beat": 0, "time": time.time()})
+        if self.is_local:
+            import fcntl
+
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                return None
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, body.encode(), 0)
+            return fd
+        try:
+            self.fs.pipe_file(path, body.encode(), mode="create")
+        except FileExistsError:
+            return None
+        except OSError as exc:
+            if exc.errno != errno.EINVAL:
+                raise
+            return None
+        info = self.lease_info(key)
+        return path if info and info.get("holder") == holder else None
+
+    def lease_info(self, key: str) -> dict | None:
+        """The lease's record (``holder``, ``beat``, ``time``), or None when nobody holds it
+        (locally: when the lock is free)."""
+        path = self._lease_path(key)
+        if self.is_local:
+            import fcntl
+
+            try:
+                fd = os.open(path, os.O_RDONLY)
+            except FileNotFoundError:
+                return None
+            try:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+                except BlockingIOError:  # held: say by whom
+                    try:
+                        return json.loads(os.pread(fd, 4096, 0) or b"{}")
+                    except json.JSONDecodeError:  # being written this instant
+                        return {"holder": "?"}
+                fcntl.flock(fd, fcntl.LOCK_UN)
+                return None
+            finally:
+                os.close(fd)
+        self._fresh(path)
+        try:
+            return json.loads(self.fs.cat_file(path))
+        except FileNotFoundError:
+            return None
+        except json.JSONDecodeError:
+            return {"holder": "?"}
+
+    def renew_lease(self, key: str, holder: str, beat: int) -> bool:
+        """The holder's heartbeat (object stores only): rewrite the lease with a new beat
+        count.  False when the lease was taken over meanwhile (it names another holder)."""
+        if self.is_local:
+            return True
+        info = self.lease_info(key)
+        if info is None or info.get("holder") != holder:
             return False
-        self.fs.pipe_file(ref, target.encode())
+        body = json.dumps({"holder": holder, "beat": beat, "time": time.time()})
+        self.fs.pipe_file(self._lease_path(key), body.encode())
         return True
+
+    def release_lease(self, key: str, handle, holder: str) -> None:
+        if self.is_local:
+            import fcntl
+
+            # The file stays (unlinking a flocked file lets a third process lock a new inode
+            # while a second still waits on the old one); `gc` removes free lease files.
+            try:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+            finally:
+                os.close(handle)
+            return
+        info = self.lease_info(key)
+        if info is not None and info.get("holder") == holder:
+            self._remove_remote(self._lease_path(key))
+
+    def break_lease(self, key: str, seen: dict) -> bool:
+        """Remove a lease whose holder stopped beating (object stores), provided it still
+        says what the caller saw; True if removed."""
+        if self.is_local:
+            return False  # the kernel frees a dead holder's lock
+        info = self.lease_info(key)
+        if info != seen:
+            return False
+        self._remove_remote(self._lease_path(key))
+        return True
+
+    # -- what runs used (evidence for gc) -------------------------------------------------
+    def record_run(self, name: str, keys: list[str]) -> None:
+        """Note that a run (its folder's name) used ``keys`` now; ``gc`` keeps what recent runs
+        used.  A failure to write it (a full disk) is a warning: the run's results stand."""
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        entry = json.dumps({"run": name, "time": time.time(), "keys": sorted(set(keys))})
+        fname = f"{stamp}-{uuid.uuid4().hex[:8]}.json"
+        try:
+            if self.is_local:
+                p = self.root / "runs" / fname
+                p.parent.mkdir(parents=True, exist_ok=True)
+                tmp = p.with_suffix(".tmp")
+                tmp.write_text(entry)
+                os.replace(tmp, p)
+            else:
+                self.fs.pipe_file(f"{self.base}/runs/{fname}", entry.encode())
+        except OSError as exc:
+            log.warning("could not record this run's keys in %s/runs (%s)", self.url, exc)
+
+    def runs(self) -> list[dict]:
+        """Every recorded run, oldest first (``{"run", "time", "keys"}``)."""
+        out = []
+        if self.is_local:
+            folder = self.root / "runs"
+            files = sorted(folder.glob("*.json")) if folder.is_dir() else []
+            for f in files:
+                try:
+                    out.append(json.loads(f.read_text()))
+                except (OSError, json.JSONDecodeError):
+                    continue
+        else:
+            folder = f"{self.base}/runs"
+            self._fresh(folder)
+            try:
+                names = sorted(self.fs.ls(folder, detail=False))
+            except FileNotFoundError:
+                names = []
+            for n in names:
+                try:
+                    out.append(json.loads(self.fs.cat_file(n)))
+                except (OSError, json.JSONDecodeError):
+                    continue
+        return sorted(out, key=lambda r: r.get("time", 0))
+
+    # -- listing, for `python -m pipeline.cache` ----------------------------------------
+    def entries(self) -> Iterator[dict]:
+        """Every published result: ``{"key", "task", "bytes", "mtime", "path"}``."""
+        if self.is_local:
+            base = self.root / "results"
+            for task_dir in sorted(p for p in base.iterdir() if p.is_dir()):
+                for path in sorted(task_dir.glob("*.zarr")):
+                    if not (path / COMPLETE).is_file():
+                        continue
+                    yield {
+                        "key": path.name[: -len(".zarr")],
+                        "task": task_dir.name,
+                        "bytes": _tree_bytes(path),
+                        "mtime": (path / COMPLETE).stat().st_mtime,
+                        "path": str(path),
+                    }
+            return
+        base = f"{self.base}/results"
+        self._fresh(base)
+        for task_dir in sorted(self.fs.ls(base, detail=False)):
+            self._fresh(task_dir)
+            for ref in sorted(p for p in self.fs.ls(task_dir, detail=False) if p.endswith(".ref")):
+                target = self._ref_target(ref)
+                if target is None:
+                    continue
+                try:
+                    size = sum(self.fs.du(target, total=False).values())
+                    mtime = self.fs.modified(ref).timestamp()
+                except (OSError, NotImplementedError):
+                    size, mtime = 0, 0.0
+                yield {
+                    "key": ref.rsplit("/", 1)[1][: -len(".ref")],
+                    "task": task_dir.rsplit("/", 1)[1],
+                    "bytes": size,
+                    "mtime": mtime,
+                    "path": target,
+                }
+
+    def leftovers(self, older_than_s: float = 0.0) -> list[dict]:
+        """What no reader will ever use: ``tmp/`` copies of interrupted writes, ``quarantine/``,
+        free lease files (local); copies no marker names (object stores).  Copies whose key
+        is leased now (being written) and those younger than ``older_than_s`` are left."""
+        now = time.time()
+        out = []
+        if self.is_local:
+            for sub in ("tmp", "quarantine"):
+                folder = self.root / sub
+                if not folder.is_dir():
+                    continue
+                for path in sorted(folder.iterdir()):
+                    key = path.name.rsplit(".", 2)[0]  # tmp/<key>.<token>.zarr
+                    if sub == "tmp" and self.lease_info(key) is not None:
+                        continue  # its writer is alive and holds the lease
+                    age = now - path.lstat().st_mtime
+                    if age < older_than_s:
+                        continue
+                    out.append({"path": str(path), "bytes": _tree_bytes(path), "why": sub})
+            folder = self.root / "leases"
+            if folder.is_dir():
+                for path in sorted(folder.glob("*.lease")):
+                    if self.lease_info(path.name[: -len(".lease")]) is None:
+                        out.append({"path": str(path), "bytes": 0, "why": "free lease"})
+            return out
+        base = f"{self.base}/results"
+        self._fresh(base)
+        for task_dir in sorted(self.fs.ls(base, detail=False)):
+            self._fresh(task_dir)
+            names = self.fs.ls(task_dir, detail=False)
+            named = {self._ref_target(r) for r in names if r.endswith(".ref")}
+            for path in sorted(p for p in names if p.endswith(".zarr")):
+                if path in named:
+                    continue
+                key = path.rsplit("/", 1)[1].rsplit(".", 2)[0]
+                if self.lease_info(key) is not None:
+                    continue
+                try:
+                    age = now - self.fs.modified(f"{path}/zarr.json").timestamp()
+                except (OSError, NotImplementedError):
+                    age = float("inf")
+                if age < older_than_s:
+                    continue
+                out.append({"path": path, "bytes": 0, "why": "orphaned copy"})
+        return out
+
+    def remove(self, path: str) -> None:
+        """Delete one result or leftover (a path from :meth:`entries` / :meth:`leftovers`)."""
+        if self.is_local:
+            p = Path(path)
+            if p.suffix == ".zarr" and p.parent.parent == self.root / "results":
+                # unpublish first (rename out of results/), so no reader sees it half-deleted
+                aside = self.root / "tmp" / f"{p.name}.deleting.{uuid.uuid4().hex[:8]}"
+                os.rename(p, aside)
+                p = aside
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            return
+        if path.endswith(".zarr"):
+            ref = path.rsplit(".", 2)[0] + ".ref"
+            if self._ref_target(ref) == path:
+                self._remove_remote(ref)  # unpublish first
+        self._remove_remote(path)
 
     # -- index for dry-run reasons -------------------------------------------------------
     def _index_path(self, name: str, label: str) -> str:

@@ -17,6 +17,29 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = "/usr/bin/chromedriver"
 
 
+def in_threads(fn, n: int) -> list:
+    """``[fn(0), ..., fn(n - 1)]``, run at the same time in ``n`` threads; re-raises the first
+    exception any of them raised."""
+    import threading
+
+    results, errors = [None] * n, []
+
+    def one(i):
+        try:
+            results[i] = fn(i)
+        except BaseException as exc:  # handed to the caller below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+    return results
+
+
 def needs_data(name: str):
     return pytest.mark.skipif(not (DATA / name).is_dir(), reason=f"{DATA / name} not present")
 

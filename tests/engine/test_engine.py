@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +14,7 @@ from pipeline.graph import build_graph
 from pipeline.keys import file_hash, make_key
 from pipeline.store import Store
 from pipeline.taskdef import task
+from tests.conftest import in_threads
 from tests.engine import toy
 
 
@@ -169,20 +169,7 @@ def test_failure_half_way_through_writing_is_never_reused(tmp_path, monkeypatch)
 
 def test_concurrent_writers_of_one_key_both_succeed(tmp_path):
     cfg = toy.config(tmp_path / "cache", dataset__sleep=0.2)
-    results, errors = {}, []
-
-    def go(i):
-        try:
-            results[i] = run(cfg, tmp_path / f"r{i}")
-        except Exception as exc:  # pragma: no cover - reported below
-            errors.append(exc)
-
-    threads = [threading.Thread(target=go, args=(i,)) for i in range(2)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert not errors
+    in_threads(lambda i: run(cfg, tmp_path / f"r{i}"), 2)
     totals = [json.loads((tmp_path / f"r{i}" / "metrics.json").read_text()) for i in range(2)]
     assert totals[0] == totals[1]
 

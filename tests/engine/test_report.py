@@ -173,7 +173,7 @@ def test_report_of_a_fake_run_folder(tmp_path):
     assert all(t["key"] in text for t in man["tasks"])
     total_row = text[text.index("<tr class='total'>") :].split("</tr>")[0]
     cells = re.findall(r"<td[^>]*>([^<]*)</td>", total_row)
-    assert cells == ["all", "3", "2", "1", "0", "0", "3.75"]
+    assert cells == ["all", "3", "2", "1", "0", "0", "0", "3.75"]  # computed, cached, waited, ...
     # measurements: one row per object, nested fields flattened, markup escaped
     heads = re.findall(r"<th[^>]*>([^<]*)</th>", text)
     assert {"fit.rms_m", "volume_m3"} <= set(heads) and "dims_m" not in heads

@@ -32,7 +32,8 @@ class SumOutput:
 
 @task("toy.source", version="1", reads=("scale", "sleep", "fail_item"))
 def make_numbers(params) -> Numbers:
-    if params["fail_item"] == params["item"]:
+    bad = params["fail_item"]  # an item, or a list of items
+    if params["item"] == bad or (isinstance(bad, list) and params["item"] in bad):
         raise InputError(f"item {params['item']}: refusing on purpose (fail_item)")
     time.sleep(params["sleep"])
     values = np.arange(4, dtype=np.float64) * params["scale"] + params["item"]
