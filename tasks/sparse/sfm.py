@@ -26,12 +26,63 @@ What is pycolmap and what is ours
       (``incremental_mapping``), triangulation from known poses (``triangulate_points``) and the
       COLMAP text writer (``Reconstruction.write_text``).  pycolmap only talks to files, so
       every call builds a throw-away SQLite database in a ``TemporaryDirectory``.
-    * hand-written: image rescaling bookkeeping, pair generation (exhaustive / sequential),
+    * hand-written: image rescaling bookkeeping, pair generation (exhaustive / sequential /
+      retrieval, and its coarse pass: vocabulary, bags of words, similarity),
       the database layout (camera, trivial rig, frame and image per view), the conversion of
       COLMAP reconstructions to :class:`SparseModel` in our conventions, point colours and the
       metrics (similarity alignment with :func:`tasks.core.geometry.umeyama`).  The readers of
       Middlebury ``*_par.txt``, ``K.txt`` and COLMAP text models, and the COLMAP writer, are in
       :mod:`tasks.io.colmap_text`.
+
+Matching: which pairs (``sfm.method``, :func:`image_pairs`)
+    * ``auto`` (default): ``exhaustive`` up to ``sfm.exhaustive_max_views`` (50) views,
+      ``retrieval`` above.  Every data set the tests and presets use (Sceaux 11 views, the
+      built-in scene 24, the temple 47) stays exhaustive, with the same matches as before.
+    * ``exhaustive``: all n (n - 1) / 2 pairs: quadratic (4,950 pairs at 100 views, 19,900
+      at 200).  ``sequential``: view i with i + 1 .. i + ``overlap`` (and i + 2^k,
+      ``quadratic_overlap``; around the end with ``loop``, for a ring): for ordered captures
+      only (video, a walk around); a folder of unordered photos is no sequence.
+    * ``retrieval``: pairs chosen by a coarse pass over the features themselves, in any view
+      order: each view's 1,024 descriptors (evenly spread over its list) are quantised on a
+      vocabulary of ``retrieval_words`` (1,024) visual words trained (seeded spherical
+      k-means) on 32,768 descriptors of the data set itself, so no vocabulary file and no
+      download; each view is then a tf-idf bag of words, and it is matched with its
+      ``retrieval_neighbors`` (20) most similar views (cosine): at most 20 n pairs, linear.
+      pycolmap's own vocabulary tree (``match_vocabtree``) needs a vocabulary file, and
+      pycolmap ships none (``VocabTreePairingOptions.vocab_tree_path`` is empty); pycolmap 4.2
+      can build one offline (``VisualIndex.build`` and ``write``), but its Python ``query``
+      does not return its results, and matching through it would hide the pair selection
+      (and its determinism) inside COLMAP's threads, so the coarse pass is ours.
+      ``Matches.method`` records the method used (``auto`` resolved).
+    * Spatial matching by known poses or GPS is not offered: ``sfm=colmap`` estimates the
+      poses, and the built-in scene's known poses are its ground truth, not an input.
+
+    Measured on the built-in scene at 320x240 (fx = fy = 262.5), SIFT defaults, one thread,
+    2 cores shared with other work (2026-12-17); pairs tried, matching seconds (the coarse
+    pass included: 1.2 s at 50 views, 1.5 s at 200), mapping seconds, registered views,
+    camera-centre RMSE relative to the scene extent and mean rotation error:
+
+    ====== ========== ====== ======= ====== ========== ========= =========
+    views  method     pairs  match s map s  registered rmse rel  rotation
+    ====== ========== ====== ======= ====== ========== ========= =========
+    50     exhaustive 1,225  16.3    5.2    50 / 50    7.4e-4    0.069 deg
+    50     retrieval  544    8.9     5.2    50 / 50    6.3e-4    0.070 deg
+    100    exhaustive 4,950  55.9    19.5   100 / 100  7.6e-4    0.078 deg
+    100    retrieval  1,200  16.7    19.1   100 / 100  5.0e-4    0.094 deg
+    200    retrieval  2,336  33.4    71.3   200 / 200  6.6e-4    0.101 deg
+    ====== ========== ====== ======= ====== ========== ========= =========
+
+    Retrieval keeps every view registered at the same accuracy; its pairs hold every view's
+    ring neighbours (at 100 views all of those within 5 steps, 66 % of those 10 steps away;
+    at 200 views all within 6 steps) and a few views across the room.  At 25 views the
+    default (``auto``) gives matches identical to those of ``exhaustive``, array for array.
+
+    The threshold: exhaustive matching tries n (n - 1) / 2 pairs, retrieval at most 20 n
+    (11 n to 12 n here) after a coarse pass of 1 to 2 s.  Matching time alone would favour
+    retrieval from about 30 views; 50 keeps exhaustive matching, the most thorough, wherever
+    it is affordable (16 s at 50 views here) and every data set used today (47 views at
+    most) as it was, and switches before its quadratic cost dominates (56 s at 100 views,
+    about 4 x that at 200, where retrieval takes 33 s).
 
 Pixel conventions (see :mod:`tasks.core.geometry`)
     * :attr:`Features.keypoints` are stored in COLMAP's convention (centre of the top-left
@@ -56,6 +107,7 @@ import pycolmap
 
 from pipeline.artifacts import Progress, export_metrics
 from pipeline.taskdef import schema, task
+from tasks.core import procpool
 from tasks.core.artifacts import (
     DatasetMeta,
     Features,
@@ -94,7 +146,14 @@ DEFAULT_PARAMS: dict = {
     "domain_size_pooling": False,  # DSP-SIFT descriptors (slower)
     "extraction_num_threads": 1,  # threads in one extraction (the engine runs views in parallel)
     # --- matching (match_features) -------------------------------------------------------
-    "method": "exhaustive",  # "exhaustive": all pairs; "sequential": neighbours in view order
+    # "auto": exhaustive up to exhaustive_max_views views, retrieval above (module docstring,
+    # "Matching"); "exhaustive": all pairs; "sequential": neighbours in view order;
+    # "retrieval": each view with its retrieval_neighbors most similar views (a coarse pass
+    # over a vocabulary of the data set's own SIFT descriptors)
+    "method": "auto",
+    "exhaustive_max_views": 50,  # auto: exhaustive up to this many views, retrieval above
+    "retrieval_neighbors": 20,  # retrieval: most similar views matched with each view
+    "retrieval_words": 1024,  # retrieval: visual words of the vocabulary (k-means centres)
     "overlap": 10,  # sequential: match view i with i+1 .. i+overlap
     "quadratic_overlap": True,  # sequential: also i+2, i+4, i+8, ... (2^k for k < overlap)
     "loop": False,  # sequential: also wrap around the end of the sequence (a ring of views)
@@ -517,6 +576,28 @@ def _extraction_options(p: dict) -> pycolmap.FeatureExtractionOptions:
     return opts
 
 
+def _sift(rgb: np.ndarray, option_values: dict) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """SIFT of an (H, W, 3) uint8 image, in a worker process (:mod:`tasks.core.procpool`):
+    grey (COLMAP's ``Bitmap.clone_as_grey``), rescaled bilinearly to ``int(W * s) x int(H * s)``
+    with ``s = max_image_size / max(W, H)`` when larger, then extraction.  Returns (N, 6)
+    float32 keypoints (x, y, a11, a12, a21, a22) at the extraction size, (N, 128) uint8
+    descriptors and that size (width, height).  Plain arrays in and out; everything that
+    holds the GIL runs here, not in the engine's thread."""
+    h, w = rgb.shape[:2]
+    bitmap = pycolmap.Bitmap.from_array(rgb).clone_as_grey()
+    cap = int(option_values["max_image_size"])
+    if cap > 0 and max(w, h) > cap:
+        s = cap / max(w, h)
+        bitmap.rescale(int(w * s), int(h * s))
+    opts = _extraction_options(option_values)
+    with _colmap_log():
+        extractor = pycolmap.FeatureExtractor.create(opts, device=pycolmap.Device.cpu)
+        kps, desc = extractor.extract(bitmap)
+    kp = np.array([(k.x, k.y, k.a11, k.a12, k.a21, k.a22) for k in kps], np.float32)
+    d = np.asarray(desc.data, np.uint8).reshape(-1, 128)
+    return kp.reshape(-1, 6), np.ascontiguousarray(d), bitmap.width, bitmap.height
+
+
 def extract_features(image: ImageArtifact, K: np.ndarray | None, params: dict) -> Features:
     """SIFT keypoints and descriptors of one view (pycolmap, CPU).
 
@@ -535,23 +616,12 @@ def extract_features(image: ImageArtifact, K: np.ndarray | None, params: dict) -
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise InputError(f"image {image.name!r}: rgb {rgb.dtype} {rgb.shape}, want (H, W, 3) uint8")
     h, w = rgb.shape[:2]
-    opts = _extraction_options(p)
     t0 = time.perf_counter()
-    bitmap = pycolmap.Bitmap.from_array(rgb).clone_as_grey()
-    cap = int(p["max_image_size"])
-    if cap > 0 and max(w, h) > cap:
-        s = cap / max(w, h)
-        bitmap.rescale(int(w * s), int(h * s))
-    nw, nh = bitmap.width, bitmap.height
-    with _colmap_log():
-        extractor = pycolmap.FeatureExtractor.create(opts, device=pycolmap.Device.cpu)
-        kps, desc = extractor.extract(bitmap)
-    kp = np.array([(k.x, k.y, k.a11, k.a12, k.a21, k.a22) for k in kps], np.float32)
-    kp = kp.reshape(-1, 6)
+    # pycolmap's extraction holds the GIL: in a worker process, extractions run in parallel
+    kp, d, nw, nh = procpool.call(_sift, rgb, {k: p[k] for k in EXTRACT_KEYS})
     sx, sy = np.float32(w / nw), np.float32(h / nh)
     kp[:, [0, 2, 4]] *= sx  # x, a11, a21
     kp[:, [1, 3, 5]] *= sy  # y, a12, a22
-    d = np.asarray(desc.data, np.uint8).reshape(-1, 128)
     log.debug(
         "%s: %d SIFT features at %dx%d in %.2f s",
         image.name,
@@ -576,14 +646,45 @@ def extract_features(image: ImageArtifact, K: np.ndarray | None, params: dict) -
 # ------------------------------------------------------------------------------------------
 
 
-def image_pairs(n: int, params: dict) -> list[tuple[int, int]]:
-    """(i, j), i < j, view pairs to match: all of them or sequential neighbours."""
+METHODS = ("auto", "exhaustive", "sequential", "retrieval")
+
+# The coarse pass of ``retrieval`` (constants: they are part of the code, as its version is).
+RETRIEVAL_FEATURES = 1024  # descriptors per view, evenly spread over its list
+RETRIEVAL_TRAIN = 32768  # descriptors, evenly drawn from all views, that train the vocabulary
+RETRIEVAL_ITERATIONS = 10  # k-means iterations
+_BLOCK = 8192  # rows per matrix product (bounds the memory of the coarse pass)
+
+
+def resolve_method(n: int, params: dict) -> str:
+    """The matching method used for ``n`` views: ``method``, with ``auto`` resolved to
+    ``exhaustive`` up to ``exhaustive_max_views`` views and to ``retrieval`` above."""
+    method = params["method"]
+    if method not in METHODS:
+        raise ValueError(f"method={method!r}; expected one of {', '.join(METHODS)}")
+    if method == "auto":
+        return "exhaustive" if n <= int(params["exhaustive_max_views"]) else "retrieval"
+    return method
+
+
+def image_pairs(
+    n: int, params: dict, features: Sequence[Features] | None = None
+) -> list[tuple[int, int]]:
+    """(i, j), i < j, sorted: the view pairs to match (:func:`resolve_method`).
+
+    ``exhaustive``: all n (n - 1) / 2 pairs.  ``sequential``: i with i + 1 .. i + overlap
+    (and i + 2^k with ``quadratic_overlap``; around the end with ``loop``).  ``retrieval``:
+    :func:`retrieval_pairs` of ``features`` (needed then), at most n * retrieval_neighbors
+    pairs."""
     p = params
-    method = p["method"]
+    method = resolve_method(n, p)
     if method == "exhaustive":
         return [(i, j) for i in range(n) for j in range(i + 1, n)]
-    if method != "sequential":
-        raise ValueError(f"method={method!r}; expected 'exhaustive' or 'sequential'")
+    if method == "retrieval":
+        if features is None or len(features) != n:
+            raise ValueError(f"retrieval pairs need the {n} views' features")
+        return retrieval_pairs(
+            features, int(p["retrieval_neighbors"]), int(p["retrieval_words"]), int(p["seed"])
+        )
     steps = set(range(1, int(p["overlap"]) + 1))
     if p["quadratic_overlap"]:
         steps |= {2**k for k in range(int(p["overlap"]))}
@@ -597,6 +698,110 @@ def image_pairs(n: int, params: dict) -> list[tuple[int, int]]:
                 continue
             if j != i:
                 pairs.add((min(i, j), max(i, j)))
+    return sorted(pairs)
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float32)
+    norm = np.linalg.norm(x, axis=1, keepdims=True)
+    return x / np.maximum(norm, 1e-12)
+
+
+def _nearest_word(desc: np.ndarray, words: np.ndarray) -> np.ndarray:
+    """Index of the most similar (unit) word of each (unit) descriptor, in row blocks."""
+    out = np.empty(len(desc), np.int64)
+    for s in range(0, len(desc), _BLOCK):
+        out[s : s + _BLOCK] = np.argmax(desc[s : s + _BLOCK] @ words.T, axis=1)
+    return out
+
+
+def build_vocabulary(train: np.ndarray, num_words: int, seed: int) -> np.ndarray:
+    """(W, D) unit visual words: spherical k-means (seeded, :data:`RETRIEVAL_ITERATIONS`
+    iterations) of the unit rows ``train``; W = min(num_words, len(train))."""
+    train = _unit_rows(train)
+    k = max(1, min(int(num_words), len(train)))
+    rng = np.random.default_rng([int(seed), 17])
+    words = train[np.sort(rng.choice(len(train), k, replace=False))].copy()
+    for _ in range(RETRIEVAL_ITERATIONS):
+        assign = _nearest_word(train, words)
+        order = np.argsort(assign, kind="stable")
+        used, starts = np.unique(assign[order], return_index=True)
+        sums = np.add.reduceat(train[order], starts, axis=0)
+        words[used] = _unit_rows(sums)  # a word that attracts nothing keeps its place
+    return words
+
+
+def _retrieval_subsample(f: Features) -> np.ndarray:
+    """(m, 128) uint8: at most :data:`RETRIEVAL_FEATURES` descriptors, evenly spread."""
+    d = np.asarray(f.descriptors).reshape(-1, 128)
+    if len(d) > RETRIEVAL_FEATURES:
+        d = d[np.linspace(0, len(d) - 1, RETRIEVAL_FEATURES).round().astype(np.int64)]
+    return d
+
+
+def bags_of_words(features: Sequence[Features], num_words: int, seed: int) -> np.ndarray:
+    """(N, W) unit tf-idf bags of visual words of the views (a row of zeros: no descriptors).
+
+    The coarse pass of ``retrieval`` matching: :data:`RETRIEVAL_FEATURES` descriptors per view
+    (evenly spread over its list), a vocabulary of ``num_words`` words trained on
+    :data:`RETRIEVAL_TRAIN` of them (evenly drawn from all views; :func:`build_vocabulary`:
+    the data set's own words, no vocabulary file), each view a histogram of its descriptors'
+    nearest words weighted by ``log(N / views containing the word)``.  Memory: the training
+    sample, the words and the bags; the views are quantised one at a time.
+    """
+    n = len(features)
+    subs = [_retrieval_subsample(f) for f in features]
+    counts = np.array([len(d) for d in subs], np.int64)
+    total = int(counts.sum())
+    if n == 0 or total == 0:
+        return np.zeros((n, 1))
+    pick = np.arange(total)
+    if total > RETRIEVAL_TRAIN:
+        pick = np.linspace(0, total - 1, RETRIEVAL_TRAIN).round().astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    view_of = np.searchsorted(starts, pick, side="right") - 1
+    train = np.concatenate([subs[v][pick[view_of == v] - starts[v]] for v in np.unique(view_of)])
+    words = build_vocabulary(train, num_words, seed)
+    tf = np.zeros((n, len(words)))
+    for i, d in enumerate(subs):
+        if len(d):
+            tf[i] = np.bincount(_nearest_word(_unit_rows(d), words), minlength=len(words))
+    df = (tf > 0).sum(axis=0)
+    bags = tf * np.log(n / np.maximum(df, 1))
+    bags /= np.maximum(np.linalg.norm(bags, axis=1, keepdims=True), 1e-12)
+    return bags
+
+
+def view_similarity(features: Sequence[Features], num_words: int, seed: int) -> np.ndarray:
+    """(N, N) cosine similarity of the views' :func:`bags_of_words` (diagonal 0; a view
+    without descriptors is similar to none)."""
+    bags = bags_of_words(features, num_words, seed)
+    sim = bags @ bags.T
+    np.fill_diagonal(sim, 0.0)
+    return sim
+
+
+def retrieval_pairs(
+    features: Sequence[Features], neighbors: int, num_words: int, seed: int
+) -> list[tuple[int, int]]:
+    """(i, j), i < j, sorted: each view with its ``neighbors`` most similar views by their
+    :func:`bags_of_words` (cosine; ties: the lower index; similarity 0: none), both ways
+    merged: at most N * neighbors pairs, so matching grows linearly with the views.  The
+    similarities are computed in blocks of rows (memory linear in N)."""
+    n = len(features)
+    if n < 2 or neighbors <= 0:
+        return []
+    bags = bags_of_words(features, num_words, seed)
+    pairs = set()
+    rows = max(1, _BLOCK * 16 // n)
+    for s in range(0, n, rows):
+        block = bags[s : s + rows] @ bags.T
+        for r, row in enumerate(block):
+            i = s + r
+            row[i] = -np.inf
+            for j in np.argsort(-row, kind="stable")[:neighbors]:
+                if row[j] > 0:
+                    pairs.add((min(i, int(j)), max(i, int(j))))
     return sorted(pairs)
 
 
@@ -638,17 +843,27 @@ def match_features(
     ``K``: None, one (3, 3) K for all views, or per-view K (list / (N, 3, 3), NaN where
     unknown), our convention.  Pairs whose two views both have a known K are verified with an
     essential matrix (config CALIBRATED); the others with a fundamental matrix.  Pairs come
-    from :func:`image_pairs` (``method`` exhaustive / sequential) and are sent to pycolmap's
+    from :func:`image_pairs` (``method`` auto / exhaustive / sequential / retrieval;
+    ``Matches.method`` is the one used, ``auto`` resolved) and are sent to pycolmap's
     ``match_image_pairs`` in batches of ``pairs_per_batch`` so that ``progress`` gets a line
     after each batch; results do not depend on the batching (RANSAC is reseeded per pair).
     """
     p = params
     n = len(features)
     names = _unique_names([f.name for f in features])
-    pairs = image_pairs(n, p)
-    Ks = _per_view_k(K, n)
+    method = resolve_method(n, p)
     t0 = time.perf_counter()
-    empty = Matches(names=names, method=p["method"])
+    pairs = image_pairs(n, p, features)
+    log.info(
+        "matching %d views: %s%s, %d pairs in %.1f s",
+        n,
+        method,
+        " (sfm.method=auto)" if p["method"] == "auto" else "",
+        len(pairs),
+        time.perf_counter() - t0,
+    )
+    Ks = _per_view_k(K, n)
+    empty = Matches(names=names, method=method)
     if not pairs:
         return empty
     batch = int(p["pairs_per_batch"]) or max(50, math.ceil(len(pairs) / 10))
@@ -711,7 +926,7 @@ def match_features(
         F=np.stack([_mat_or_nan(None if r[4] is None else r[4].F) for r in rows]),
         E=np.stack([_mat_or_nan(None if r[4] is None else r[4].E) for r in rows]),
         H=np.stack([_mat_or_nan(None if r[4] is None else r[4].H) for r in rows]),
-        method=p["method"],
+        method=method,
     )
     verified = int((lengths > 0).sum())
     log.info(
@@ -1180,6 +1395,9 @@ EXTRACT_KEYS = (
 )
 MATCH_KEYS = (
     "method",
+    "exhaustive_max_views",
+    "retrieval_neighbors",
+    "retrieval_words",
     "overlap",
     "quadratic_overlap",
     "loop",

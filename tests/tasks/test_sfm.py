@@ -369,6 +369,106 @@ def test_image_pairs():
         pairs(3, method="vocab")
 
 
+def ring_features(n: int, order=None, per_landmark: int = 8, seed: int = 0) -> list:
+    """Features of n views on a ring: view i sees landmarks i-2 .. i+2 (mod n), each landmark
+    ``per_landmark`` SIFT-like descriptors (uint8), with a little noise per view.  Ring
+    neighbours at distance 1 share 4 landmarks, at 2 share 3, ..., at 5 or more none.
+    ``order``: the list position of each ring view (unordered photos)."""
+    rng = np.random.default_rng(seed)
+    landmarks = np.clip(rng.normal(40, 30, (n, per_landmark, 128)), 0, 255)
+    feats = [None] * n
+    for i in range(n):
+        seen = landmarks[[(i + d) % n for d in range(-2, 3)]].reshape(-1, 128)
+        desc = np.clip(seen + rng.normal(0, 2, seen.shape), 0, 255).astype(np.uint8)
+        k = i if order is None else order[i]
+        feats[k] = sfm.Features(
+            name=f"v{k:03d}",
+            width=64,
+            height=48,
+            keypoints=np.zeros((len(desc), 6), np.float32),
+            descriptors=desc,
+        )
+    return feats
+
+
+def ring_distance(pair, n: int, order=None) -> int:
+    """Ring distance of a pair of list positions (``order``: list position of each ring view)."""
+    ring = dict(enumerate(range(n))) if order is None else {int(k): i for i, k in enumerate(order)}
+    d = abs(ring[pair[0]] - ring[pair[1]])
+    return min(d, n - d)
+
+
+def ring_pairs(n: int, distances, order=None) -> set:
+    pos = list(range(n)) if order is None else [int(k) for k in order]
+    return {tuple(sorted((pos[i], pos[(i + d) % n]))) for i in range(n) for d in distances}
+
+
+def test_auto_matching_is_exhaustive_up_to_the_threshold_and_retrieval_above():
+    assert SFM["method"] == "auto" and SFM["exhaustive_max_views"] == 50
+    # today's data sets stay exhaustive: Sceaux 11, the built-in scene 24, the temple 47
+    for n in (3, 11, 24, 47, 50):
+        assert sfm.resolve_method(n, only(sfm.MATCH_KEYS)) == "exhaustive"
+        assert len(sfm.image_pairs(n, only(sfm.MATCH_KEYS))) == n * (n - 1) // 2
+    assert sfm.resolve_method(51, only(sfm.MATCH_KEYS)) == "retrieval"
+    assert sfm.resolve_method(9, only(sfm.MATCH_KEYS, exhaustive_max_views=8)) == "retrieval"
+    for m in ("exhaustive", "sequential", "retrieval"):
+        assert sfm.resolve_method(500, only(sfm.MATCH_KEYS, method=m)) == m
+    with pytest.raises(ValueError, match="method"):
+        sfm.resolve_method(3, only(sfm.MATCH_KEYS, method="vocab"))
+
+
+def test_auto_pair_count_is_quadratic_up_to_the_threshold_then_linear():
+    """Threshold 30, 4 neighbours: n (n - 1) / 2 pairs up to 30 views; above, each view with
+    its ring neighbours and nothing farther than ring distance 3 (views 5 apart share
+    nothing), 2 n to 2.2 n pairs: doubling the views doubles the pairs.  (A vocabulary of half
+    as many words as the test's 8 n distinct descriptors: with more words than distinct
+    descriptors, the copies of one descriptor would fall on different words.)"""
+    counts = {}
+    for n in (20, 30, 31, 60, 120):
+        params = only(
+            sfm.MATCH_KEYS, exhaustive_max_views=30, retrieval_neighbors=4, retrieval_words=4 * n
+        )
+        pairs = sfm.image_pairs(n, params, ring_features(n))
+        counts[n] = len(pairs)
+        if n <= 30:
+            assert counts[n] == n * (n - 1) // 2
+            continue
+        assert ring_pairs(n, (1,)) <= set(pairs)
+        assert max(ring_distance(q, n) for q in pairs) <= 3
+        assert 2 * n <= counts[n] <= 2.2 * n <= 4 * n
+    assert counts[20] == 190 and counts[30] == 435
+    assert 1.9 < counts[120] / counts[60] < 2.1
+    with pytest.raises(ValueError, match="features"):
+        sfm.image_pairs(40, only(sfm.MATCH_KEYS, exhaustive_max_views=30))  # no descriptors
+
+
+def test_retrieval_pairs_find_each_views_neighbours_in_any_order():
+    """The coarse pass does not rely on the view order: the ring's views listed in a random
+    order still get their ring neighbours and no stranger (sequential matching would pair
+    strangers)."""
+    n = 40
+    order = np.random.default_rng(3).permutation(n)
+    feats = ring_features(n, order=order)
+    for k in (2, 4):
+        pairs = sfm.retrieval_pairs(feats, k, 160, seed=0)
+        assert ring_pairs(n, (1,), order) <= set(pairs)
+        assert max(ring_distance(q, n, order) for q in pairs) <= (2 if k == 2 else 3)
+        assert len(pairs) <= n * k
+    # the similarity falls with the shared landmarks (ring distance 1, 2, 3, 4); views that
+    # share none are similar only by chance (words merged by the quantisation), well below
+    sim = sfm.view_similarity(feats, 160, seed=0)
+    a, b = order[0], order
+    assert sim[a, b[1]] > sim[a, b[2]] > sim[a, b[3]] > sim[a, b[4]]
+    assert sim[a, b[4]] > 2 * max(sim[a, b[d]] for d in range(5, 21))
+    assert sim[a, a] == 0
+    # a view without descriptors is paired with none; the others keep their neighbours
+    gone = int(order[7])
+    feats[gone] = sfm.Features(name=feats[gone].name, width=64, height=48)
+    pairs = sfm.retrieval_pairs(feats, 4, 160, seed=0)
+    assert not [q for q in pairs if gone in q]
+    assert {q for q in ring_pairs(n, (1,), order) if gone not in q} <= set(pairs)
+
+
 def test_map_task_with_fewer_than_three_registered_views_stops_the_run():
     """Three views without a verified match: the mapper finds no model, and sfm.map stops
     the run saying how many registered of how many and what to do (not exit 0 with an
