@@ -17,6 +17,17 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = "/usr/bin/chromedriver"
 
 
+def shared_cache(tmp_path_factory) -> Path:
+    """The cache the end-to-end modules share (one SfM of the built-in scene for them all).
+    Under pytest-xdist both test processes share it: it lies in the session's folder above
+    theirs, and the cache's leases turn a task one process is computing into a wait for the
+    other, never a second computation."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent
+    return base / "dense_cache"
+
+
 def in_threads(fn, n: int) -> list:
     """``[fn(0), ..., fn(n - 1)]``, run at the same time in ``n`` threads; re-raises the first
     exception any of them raised."""

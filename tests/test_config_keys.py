@@ -26,7 +26,7 @@ from pipeline.config import register, stage_schemas
 from pipeline.graph import GraphBuilder, PlanError, PlanIncomplete
 from pipeline.runner import run_graph
 from pipeline.store import Store
-from tests.conftest import DATA
+from tests.conftest import DATA, shared_cache
 from tests.tasks.planning import other_value
 
 pytestmark = pytest.mark.slow
@@ -199,7 +199,7 @@ def planned(hydra_ctx, tmp_path_factory):
                     shutil.copytree(data / "depth", data / "depth_copy")
                 config["dataset"]["path"] = str(data)
             # the e2e modules' shared cache: their SfM of the built-in scene is this one's
-            config["cache"]["root"] = str(tmp_path_factory.getbasetemp() / "dense_cache")
+            config["cache"]["root"] = str(shared_cache(tmp_path_factory))
             store = Store(config["cache"]["root"])
             cache[base] = (config, store, _plan(config, store, compute=True))
         return cache[base]

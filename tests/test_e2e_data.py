@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.conftest import DATA, cli, manifest, metrics, needs_data, statuses
+from tests.conftest import DATA, cli, manifest, metrics, needs_data, shared_cache, statuses
 
 pytestmark = pytest.mark.slow
 
@@ -57,7 +57,7 @@ def test_temple_known_poses_uses_all_views_and_a_moved_folder_stays_cached(
         "~views",  # SfM only: the dense stages have their own tests and take no paths
         "~densify",
         "~fuse",
-        f"cache.root={tmp_path_factory.getbasetemp() / 'dense_cache'}",
+        f"cache.root={shared_cache(tmp_path_factory)}",
     ]
     run_dir = tmp_path / "run"
     cli(*common, f"dataset.path={first}", f"hydra.run.dir={run_dir}")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import cli, manifest, metrics, statuses
+from tests.conftest import cli, manifest, metrics, shared_cache, statuses
 from tests.engine.test_report import assert_page_ok, resolved_images
 
 pytestmark = pytest.mark.slow
@@ -31,7 +31,7 @@ def _run(tmp: Path, cache: Path, name: str, *args: str):
 
 @pytest.fixture(scope="module")
 def full(tmp_path_factory):
-    cache = tmp_path_factory.getbasetemp() / "dense_cache"  # shared with the other e2e modules
+    cache = shared_cache(tmp_path_factory)  # shared with the other e2e modules
     tmp = tmp_path_factory.mktemp("full")
     run_dir, proc, seconds = _run(tmp, cache, "first")
     print(f"\n+experiment=indoor: {len(manifest(run_dir)['tasks'])} tasks in {seconds:.0f} s")

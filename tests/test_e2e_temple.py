@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from tests.conftest import cli, manifest, metrics, needs_data
+from tests.conftest import cli, manifest, metrics, needs_data, shared_cache
 from tests.tasks.test_fuse import TEMPLE_BOX, _temple_cloud
 
 pytestmark = [pytest.mark.slow, needs_data("temple_ring")]
@@ -33,7 +33,7 @@ def _run(tmp, cache, name, *args):
 
 @pytest.fixture(scope="module")
 def temple(tmp_path_factory):
-    cache = tmp_path_factory.getbasetemp() / "dense_cache"
+    cache = shared_cache(tmp_path_factory)
     tmp = tmp_path_factory.mktemp("temple")
     run_dir, seconds = _run(tmp, cache, "mrf")
     print(f"\ntemple chain: {seconds:.0f} s")

@@ -211,12 +211,12 @@ def test_a_lease_nobody_renews_is_taken_over(bucket):
 def test_a_live_holders_heartbeat_keeps_its_lease(bucket):
     store = Store(bucket)
     key = "toy.source-alive"
-    lease, _ = acquire_or_wait(store, key, "alive", ttl_s=1.0)
+    lease, _ = acquire_or_wait(store, key, "alive", ttl_s=2.0)
     try:
         t0 = time.monotonic()
         other = Store(bucket)
-        got, _ = acquire_or_wait(other, key, "alive", ttl_s=1.0, wait_s=3.0)
-        assert time.monotonic() - t0 >= 3.0  # waited the whole wait_s: never taken over
+        got, _ = acquire_or_wait(other, key, "alive", ttl_s=2.0, wait_s=5.0)
+        assert time.monotonic() - t0 >= 5.0  # waited the whole wait_s: never taken over
         assert got.handle is None  # computed without a lease after lease_wait_s
         assert store.lease_info(key)["holder"] == lease.holder
         assert store.lease_info(key)["beat"] >= 2

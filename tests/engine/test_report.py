@@ -20,7 +20,7 @@ from pipeline.app import RunError, run
 from pipeline.taskdef import task
 from tasks.core.artifacts import ImageArtifact, SparseModel
 from tasks.core.geometry import look_at
-from tests.conftest import cli, manifest
+from tests.conftest import cli, manifest, shared_cache
 from tests.engine import toy
 
 # ------------------------------------------------------------------------------------------
@@ -576,7 +576,7 @@ def test_reports_of_a_real_indoor_sweep_open_in_chromium(browser, tmp_path, tmp_
         "~fuse",
         "cluster.workers=1,2",  # changes no key
         f"hydra.sweep.dir={sweep}",
-        f"cache.root={tmp_path_factory.getbasetemp() / 'dense_cache'}",
+        f"cache.root={shared_cache(tmp_path_factory)}",
     )
     for job in ("0", "1"):
         man = manifest(sweep / job)
