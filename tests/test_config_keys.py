@@ -145,6 +145,12 @@ def _compose(overrides: list[str]) -> dict:
     return OmegaConf.to_container(cfg, resolve=True)
 
 
+def _data_params(node) -> dict:
+    """The parameters a planner handed ``node`` besides its declared config values."""
+    declared = {q.rsplit(".", 1)[-1] for q in node.reads} | set(node.reads)
+    return {k: v for k, v in node.params.items() if k not in declared}
+
+
 def _descendants(g: GraphBuilder, labels: set[str]) -> set[str]:
     children: dict[str, set[str]] = {}
     for node in g.nodes.values():
@@ -214,6 +220,7 @@ def test_each_value_changes_exactly_the_keys_of_the_tasks_that_declare_it(planne
     assert config[group]["impl"] == dataclasses.fields(schema)[0].default, "wrong base"
     base_keys = {n.label: n.key for n in g0.nodes.values()}
     base_inputs = {n.label: sorted(u.label for u in n.upstream()) for n in g0.nodes.values()}
+    base_data = {n.label: _data_params(n) for n in g0.nodes.values()}
     declared = {q for n in g0.nodes.values() for q in n.reads}
     inert = set(getattr(schema, "__inert__", ()))
     problems = []
@@ -244,7 +251,15 @@ def test_each_value_changes_exactly_the_keys_of_the_tasks_that_declare_it(planne
             if n.label in base_inputs
             and sorted(u.label for u in n.upstream()) != base_inputs[n.label]
         }
-        expected = set() if f.name in inert else _descendants(g1, declaring | reshaped)
+        # A value that changes what a planner hands a task as data (the folder dataset's given
+        # calibration decides whether ingest applies the EXIF orientation) changes that
+        # task's key too: its data parameters are in the key, in plain sight.
+        replanned = {
+            n.label
+            for n in g1.nodes.values()
+            if n.label in base_data and _data_params(n) != base_data[n.label]
+        }
+        expected = set() if f.name in inert else _descendants(g1, declaring | reshaped | replanned)
         if f.name not in inert and not declaring:
             problems.append(f"{q}: no task of the altered plan declares it")
         elif changed != expected:
