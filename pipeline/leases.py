@@ -92,6 +92,8 @@ class _Keeper:
             with self._lock:
                 held = list(self._held.items())
             now = time.monotonic()
+            # beats of released leases go (an id may be reused by the next lease)
+            last = {ident: t for ident, t in last.items() if ident in dict(held)}
             for ident, (lease, ttl_s) in held:
                 if now - last.get(ident, now - ttl_s) < ttl_s / 3:
                     continue
