@@ -114,6 +114,113 @@ def _view_points(dm: DepthMap, rgb: np.ndarray | None):
     return X, n, col, foot
 
 
+class VoxelMerge:
+    """Points merged per voxel of side ``voxel`` as they come, view by view, in bounded memory.
+
+    A voxel's point is the mean position, the normalised sum of normals and the mean colour of
+    the points that fall in it; its score the largest of theirs; its visibility the views that
+    contributed.  Voxel ``q = floor((X - lo) / voxel)`` with ``lo`` the lower corner of every
+    point to come (the caller knows it: :func:`fuse_depth_maps` finds it in its first pass),
+    so the result does not depend on how the points were split into calls of :meth:`add`.
+    Each call is reduced to one row per voxel at once; the rows are reduced again whenever
+    they pass ``max_rows``, so memory follows the number of voxels, not the number of points.
+    """
+
+    def __init__(self, lo: np.ndarray, hi: np.ndarray, voxel: float, max_rows: int = 4_000_000):
+        self.lo = np.asarray(lo, np.float64)
+        self.voxel = float(voxel)
+        dims = np.floor((np.asarray(hi, np.float64) - self.lo) / self.voxel).astype(np.int64) + 1
+        if float(np.prod(dims.astype(np.float64))) >= 2.0**62:
+            raise InputError(f"fuse: voxel {voxel:g} is too small for the cloud's extent")
+        self.dims = dims
+        self.max_rows = int(max_rows)
+        self._rows: list[tuple] = []  # (keys, count, sum xyz, sum normal, sum colour, max score)
+        self._n_rows = 0
+        self._pairs: list[tuple[np.ndarray, int]] = []  # (voxel keys, view) per call
+
+    def _keys(self, points: np.ndarray) -> np.ndarray:
+        q = np.floor((points - self.lo) / self.voxel).astype(np.int64)
+        q = np.clip(q, 0, self.dims - 1)  # a point on the upper face stays in the last voxel
+        return (q[:, 0] * self.dims[1] + q[:, 1]) * self.dims[2] + q[:, 2]
+
+    @staticmethod
+    def _reduce(keys, count, sx, sn, sc, smax):
+        order = np.argsort(keys, kind="stable")
+        ks = keys[order]
+        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]]) if len(ks) else np.zeros(0, int)
+        return (
+            ks[starts],
+            np.add.reduceat(count[order], starts),
+            np.add.reduceat(sx[order], starts, axis=0),
+            np.add.reduceat(sn[order], starts, axis=0),
+            np.add.reduceat(sc[order], starts, axis=0),
+            np.maximum.reduceat(smax[order], starts),
+        )
+
+    def add(self, points, normals, colors, score, view: int) -> None:
+        """Points (P, 3) model frame, normals (P, 3), colours (P, 3) uint8 and scores (P,) of
+        one view (index ``view`` in the names the visibility refers to; -1: none)."""
+        points = np.asarray(points, np.float64).reshape(-1, 3)
+        if len(points) == 0:
+            return
+        row = self._reduce(
+            self._keys(points),
+            np.ones(len(points), np.int64),
+            points,
+            np.asarray(normals, np.float64).reshape(-1, 3),
+            np.asarray(colors, np.float64).reshape(-1, 3),
+            np.asarray(score, np.float32).reshape(-1),
+        )
+        self._rows.append(row)
+        self._pairs.append((row[0], int(view)))
+        self._n_rows += len(row[0])
+        if self._n_rows > self.max_rows and len(self._rows) > 1:
+            self._compact()
+
+    def _compact(self) -> None:
+        parts = list(zip(*self._rows))
+        self._rows = [self._reduce(*(np.concatenate(p) for p in parts))]
+        self._n_rows = len(self._rows[0][0])
+
+    def result(self):
+        """``(points, normals, colors, score, vis_offsets, vis_views)`` as
+        :class:`~tasks.core.artifacts.PointCloud` stores them, voxels in key order."""
+        if not self._rows:
+            return (
+                np.zeros((0, 3), np.float32),
+                np.zeros((0, 3), np.float32),
+                np.zeros((0, 3), np.uint8),
+                np.zeros(0, np.float32),
+                np.zeros(1, np.int64),
+                np.zeros(0, np.int32),
+            )
+        if len(self._rows) > 1:
+            self._compact()
+        keys, counts, sx, sn, sc, smax = self._rows[0]
+        self._rows = []
+        m = len(keys)
+        pts = sx / counts[:, None]
+        nrm = sn / np.maximum(np.linalg.norm(sn, axis=1, keepdims=True), 1e-300)
+        col = np.clip(np.rint(sc / counts[:, None]), 0, 255).astype(np.uint8)
+        nviews = max(v for _, v in self._pairs) + 2
+        pair_key = np.concatenate(
+            [np.searchsorted(keys, k).astype(np.int64) * nviews + (v + 1) for k, v in self._pairs]
+        )
+        self._pairs = []
+        pair_key.sort()
+        pair_key = pair_key[np.r_[True, pair_key[1:] != pair_key[:-1]]]
+        pair_voxel, pair_view = pair_key // nviews, pair_key % nviews - 1
+        offsets = np.searchsorted(pair_voxel, np.arange(m + 1)).astype(np.int64)
+        return (
+            pts.astype(np.float32),
+            nrm.astype(np.float32),
+            col,
+            smax.astype(np.float32),
+            offsets,
+            pair_view.astype(np.int32),
+        )
+
+
 def voxel_merge(
     points: np.ndarray,
     normals: np.ndarray,
@@ -122,50 +229,33 @@ def voxel_merge(
     view: np.ndarray,
     voxel: float,
 ):
-    """Merge points per voxel of side ``voxel``: means of position, normal, colour; max score.
+    """Merge points per voxel of side ``voxel`` (:class:`VoxelMerge` over the points' own box;
+    ``view``: (P,) view index of each point, -1 for none).
 
     Returns ``(points, normals, colors, score, vis_offsets, vis_views)``.
     """
+    points = np.asarray(points, np.float64).reshape(-1, 3)
     if len(points) == 0:
-        return (
-            np.zeros((0, 3), np.float32),
-            np.zeros((0, 3), np.float32),
-            np.zeros((0, 3), np.uint8),
-            np.zeros(0, np.float32),
-            np.zeros(1, np.int64),
-            np.zeros(0, np.int32),
-        )
-    q = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
-    dims = q.max(axis=0) + 1
-    if float(np.prod(dims.astype(np.float64))) >= 2.0**62:
-        raise InputError(f"fuse: voxel {voxel:g} is too small for the cloud's extent")
-    key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
-    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
-    m = len(counts)
+        return VoxelMerge(np.zeros(3), np.zeros(3), 1.0).result()
+    merge = VoxelMerge(points.min(axis=0), points.max(axis=0), voxel)
+    view = np.asarray(view, np.int64).reshape(-1)
+    for v in np.unique(view):
+        sel = view == v
+        merge.add(points[sel], normals[sel], colors[sel], score[sel], int(v))
+    return merge.result()
 
-    def sums(values):
-        return np.stack([np.bincount(inv, values[:, k], m) for k in range(values.shape[1])], 1)
 
-    pts = sums(points) / counts[:, None]
-    nsum = sums(normals)
-    nrm = nsum / np.maximum(np.linalg.norm(nsum, axis=1, keepdims=True), 1e-300)
-    col = np.clip(np.rint(sums(colors.astype(np.float64)) / counts[:, None]), 0, 255)
-    col = col.astype(np.uint8)
-    smax = np.zeros(m)
-    np.maximum.at(smax, inv, score)
-    nviews = int(view.max()) + 2 if len(view) else 1
-    pair_key = np.unique(inv.astype(np.int64) * nviews + (view.astype(np.int64) + 1))
-    pair_voxel, pair_view = pair_key // nviews, pair_key % nviews - 1
-    offsets = np.searchsorted(pair_voxel, np.arange(m + 1)).astype(np.int64)
-    return (
-        pts.astype(np.float32),
-        nrm.astype(np.float32),
-        col,
-        smax.astype(np.float32),
-        offsets,
-        pair_view.astype(np.int32),
-    )
+def _voxel_side(p, footprints: np.ndarray) -> float:
+    """``voxel_size``, or ``voxel_px`` times the median footprint (z / f) of the points."""
+    if p["voxel_size"] is not None:
+        voxel = float(p["voxel_size"])
+    elif len(footprints):
+        voxel = float(p["voxel_px"]) * float(np.median(footprints))
+    else:
+        voxel = 1.0
+    if not voxel > 0:
+        raise InputError(f"fuse: voxel size {voxel} must be > 0")
+    return voxel
 
 
 def fuse_depth_maps(
@@ -183,6 +273,12 @@ def fuse_depth_maps(
     (H, W, 3) uint8 image on the depth map's grid (or None); ``roi``: None or
     ``(roi_from_model (3, 4), lo, hi)``; ``view_index``: the index of each depth map's view in
     the names the cloud's visibility refers to (default 0..n-1).
+
+    Two passes over the views, so that memory stays near the size of the maps themselves
+    plus the merged cloud (not every pixel's point at once): the first projects each view's
+    points into the other maps and keeps, per view, which points passed (a bit and a count
+    per pixel), with their footprints and bounding box; the second lifts each view's points
+    again and merges the kept ones into voxels as it goes (:class:`VoxelMerge`).
     """
     p = params
     n = len(depth_maps)
@@ -192,19 +288,23 @@ def fuse_depth_maps(
     rel_tol = float(p["max_rel_depth"])
     cos_max = np.cos(np.radians(float(p["max_normal_deg"])))
     min_views = int(p["min_views"])
-    data = [_view_points(dm, c) for dm, c in zip(depth_maps, colours)]
+    # the maps as stored (float32): gathered values are promoted exactly where they are used
     cams = [
         (
             np.asarray(dm.K, np.float64),
             np.asarray(dm.cam_from_world, np.float64),
-            np.asarray(dm.depth_z_m, np.float64),
-            np.asarray(dm.normals_cam, np.float64),
+            np.asarray(dm.depth_z_m),
+            np.asarray(dm.normals_cam),
         )
         for dm in depth_maps
     ]
     axes = [c[1][2, :3] for c in cams]
-    keep_pts, keep_n, keep_c, keep_s, keep_v, keep_f = [], [], [], [], [], []
-    for i, (X, nrm, col, foot) in enumerate(data):
+    kept: list[tuple[np.ndarray, np.ndarray]] = []  # per view: (selected, count of selected)
+    footprints: list[np.ndarray] = []
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for i, dm in enumerate(depth_maps):
+        X, nrm, _, foot = _view_points(dm, None)
+        has_normals = bool(np.any(nrm))
         count = np.ones(len(X), np.int32)
         for j, (K, pose, D, N) in enumerate(cams):
             if j == i or len(X) == 0:
@@ -217,45 +317,48 @@ def fuse_depth_maps(
             ok = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
             ui = np.where(ok, ui, 0).astype(np.int64)
             vi = np.where(ok, vi, 0).astype(np.int64)
-            d = D[vi, ui]
+            d = D[vi, ui].astype(np.float64)
             with np.errstate(invalid="ignore"):
                 agree = ok & (np.abs(d - z) <= rel_tol * z)
-            if N.shape[:2] == D.shape and np.any(nrm):
-                nj = N[vi, ui] @ np.ascontiguousarray(pose[:, :3])
+            if N.shape[:2] == D.shape and has_normals:
+                nj = N[vi, ui].astype(np.float64) @ np.ascontiguousarray(pose[:, :3])
                 agree &= np.einsum("ij,ij->i", nj, nrm) >= cos_max
             count += agree
         sel = count >= min_views
         if roi is not None:
             sel &= points_in_box(X, *roi)
-        keep_pts.append(X[sel])
-        keep_n.append(nrm[sel])
-        keep_c.append(col[sel])
-        keep_s.append(count[sel].astype(np.float32))
-        keep_v.append(np.full(int(sel.sum()), view_index[i], np.int32))
-        keep_f.append(foot[sel])
+        kept.append((sel, count[sel].astype(np.float32)))
+        footprints.append(foot[sel].astype(np.float32))
+        if sel.any():
+            lo = np.minimum(lo, X[sel].min(axis=0))
+            hi = np.maximum(hi, X[sel].max(axis=0))
         if progress is not None:
             progress(f"view {i + 1}/{n}")
-    X = np.concatenate(keep_pts) if keep_pts else np.zeros((0, 3))
-    N = np.concatenate(keep_n) if keep_n else np.zeros((0, 3))
-    C = np.concatenate(keep_c) if keep_c else np.zeros((0, 3), np.uint8)
-    S = np.concatenate(keep_s) if keep_s else np.zeros(0, np.float32)
-    V = np.concatenate(keep_v) if keep_v else np.zeros(0, np.int32)
-    Fp = np.concatenate(keep_f) if keep_f else np.zeros(0)
-    return _merged_cloud(X, N, C, S, V, Fp, p, depth_maps)
+    raw = sum(int(s.sum()) for s, _ in kept)
+    voxel = _voxel_side(p, np.concatenate(footprints))
+    del footprints
+    if raw == 0:
+        return _cloud_of(VoxelMerge(np.zeros(3), np.zeros(3), voxel).result(), depth_maps)
+    merge = VoxelMerge(lo, hi, voxel)
+    for i, (dm, rgb) in enumerate(zip(depth_maps, colours)):
+        sel, score = kept[i]
+        if not sel.any():
+            continue
+        X, nrm, col, _ = _view_points(dm, rgb)
+        merge.add(X[sel], nrm[sel], col[sel], score, view_index[i])
+        kept[i] = None
+    cloud = _cloud_of(merge.result(), depth_maps)
+    log.info(
+        "fuse: %d consistent depth pixels -> %d points (voxel %.3g)",
+        raw,
+        len(cloud.points_xyz),
+        voxel,
+    )
+    return cloud
 
 
-def _merged_cloud(X, N, C, S, V, footprints, p, depth_maps) -> PointCloud:
-    if p["voxel_size"] is not None:
-        voxel = float(p["voxel_size"])
-    elif len(footprints):
-        voxel = float(p["voxel_px"]) * float(np.median(footprints))
-    else:
-        voxel = 1.0
-    if not voxel > 0:
-        raise InputError(f"fuse: voxel size {voxel} must be > 0")
-    raw = len(X)
-    pts, nrm, col, score, offsets, vis = voxel_merge(X, N, C, S, V, voxel)
-    log.info("fuse: %d consistent depth pixels -> %d points (voxel %.3g)", raw, len(pts), voxel)
+def _cloud_of(merged, depth_maps) -> PointCloud:
+    pts, nrm, col, score, offsets, vis = merged
     units = depth_maps[0].units if depth_maps else "model"
     return PointCloud(
         points_xyz=pts,
@@ -267,6 +370,18 @@ def _merged_cloud(X, N, C, S, V, footprints, p, depth_maps) -> PointCloud:
         vis_views=vis,
         units=units,
     )
+
+
+def _merged_cloud(X, N, C, S, V, footprints, p, depth_maps) -> PointCloud:
+    voxel = _voxel_side(p, footprints)
+    cloud = _cloud_of(voxel_merge(X, N, C, S, V, voxel), depth_maps)
+    log.info(
+        "fuse: %d consistent depth pixels -> %d points (voxel %.3g)",
+        len(X),
+        len(cloud.points_xyz),
+        voxel,
+    )
+    return cloud
 
 
 def _overlap_tracks(depth_maps: Sequence[DepthMap], per_view: int = 400, rel_tol: float = 0.01):

@@ -111,6 +111,40 @@ def test_roi_and_voxel_size():
         fuse.fuse_depth_maps([], [], params_of())
 
 
+def test_voxel_merge_known_answer_and_independent_of_how_points_arrive():
+    """Two points in one voxel and one alone: means, normalised normal sum, mean colour, max
+    score, visibility; the same cloud when the points come view by view with a compaction
+    after every call (``max_rows=1``) as in one call."""
+    X = np.array([[0.01, 0.01, 0.01], [0.03, 0.02, 0.01], [0.25, 0.01, 0.01]])
+    N = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    C = np.array([[10, 20, 30], [30, 40, 50], [200, 200, 200]], np.uint8)
+    S = np.array([2.0, 3.0, 5.0], np.float32)
+    V = np.array([4, 1, 1])
+    pts, nrm, col, score, offsets, vis = fuse.voxel_merge(X, N, C, S, V, 0.1)
+    np.testing.assert_allclose(pts, [[0.02, 0.015, 0.01], [0.25, 0.01, 0.01]], atol=1e-7)
+    np.testing.assert_allclose(nrm[0], [0.0, 2**-0.5, 2**-0.5], atol=1e-7)
+    np.testing.assert_array_equal(col, [[20, 30, 40], [200, 200, 200]])
+    np.testing.assert_array_equal(score, [3.0, 5.0])
+    np.testing.assert_array_equal(offsets, [0, 2, 3])
+    np.testing.assert_array_equal(vis, [1, 4, 1])  # views of each voxel, in order
+
+    rng = np.random.default_rng(3)
+    P = rng.uniform(-1, 1, (5000, 3))
+    Nr = rng.normal(size=(5000, 3))
+    Cr = rng.integers(0, 256, (5000, 3), dtype=np.uint8)
+    Sr = rng.integers(2, 9, 5000).astype(np.float32)
+    Vr = rng.integers(0, 7, 5000)
+    whole = fuse.voxel_merge(P, Nr, Cr, Sr, Vr, 0.2)
+    merge = fuse.VoxelMerge(P.min(axis=0), P.max(axis=0), 0.2, max_rows=1)
+    for v in range(7):
+        s = Vr == v
+        merge.add(P[s], Nr[s], Cr[s], Sr[s], v)
+    parts = merge.result()
+    assert len(whole[0]) == len(parts[0]) > 100
+    for a, b in zip(whole, parts):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+
+
 def test_pycolmap_fusion_on_the_same_maps():
     maps, colours, _ = views_of_plane()
     cloud = fuse.fuse_with_colmap(maps, colours, params_of(min_views=2))
