@@ -84,6 +84,7 @@ NEEDS_DATA = {
 # Values whose change is not a plain +1 / x1.25 / not: another valid value of the option; a
 # dict sets several values of the section together (values that are only valid as a set).
 ALTERNATIVES = {
+    "views.roi": "none",  # the base (indoor) has the dataset's box: none drops it
     "dataset.extensions": [".png"],
     "dataset.calibration": None,
     "dataset.poses": None,

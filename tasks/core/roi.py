@@ -13,6 +13,7 @@ import numpy as np
 from pipeline.artifacts import InputError
 from tasks.core.artifacts import DatasetMeta, SparseModel, ViewSelection
 from tasks.core.evaluation import model_to_world_similarity
+from tasks.core.geometry import camera_center
 
 log = logging.getLogger(__name__)
 
@@ -83,3 +84,63 @@ def roi_params(sel: ViewSelection) -> dict:
         "roi_min": [float(x) for x in roi[1]],
         "roi_max": [float(x) for x in roi[2]],
     }
+
+
+def auto_roi(
+    model: SparseModel,
+    used: np.ndarray,
+    min_track_quantile: float = 0.5,
+    percentiles: tuple[float, float] = (2.0, 98.0),
+    margin: float = 0.1,
+):
+    """A region of interest found from the cameras and the SfM points, for photos without one:
+    ``(roi_from_model (3, 4), lo (3,), hi (3,))`` or None when there is too little to go on.
+
+    The part of the scene the cameras look at: SfM points seen by many of the ``used`` views
+    (track length at least the ``min_track_quantile`` quantile of the tracks, and 3); when
+    the optical axes converge (the views turn around something), only those nearer to the
+    axes' point of closest approach than 0.8 times the cameras' median distance to it (what
+    lies behind the object, a wall or the sky, goes).  The box is the ``percentiles`` of
+    those points along their principal axes, grown by ``margin`` of its size on every side;
+    ``roi_from_model`` is the rotation into those axes (scale 1), so the box is tight
+    whichever way the model frame is turned.
+    """
+    used = np.asarray(used, bool)
+    pts = np.asarray(model.points_xyz, np.float64).reshape(-1, 3)
+    obs_v = np.asarray(model.obs_view, np.int64)
+    obs_p = np.asarray(model.obs_point, np.int64)
+    if len(pts) < 20 or used.sum() < 2:
+        return None
+    seen = used[obs_v]
+    track = np.bincount(obs_p[seen], minlength=len(pts))
+    need = max(3.0, float(np.quantile(track[track > 0], min_track_quantile)))
+    sel = track >= need
+    poses = np.asarray(model.cam_from_world, np.float64)[used]
+    centres = np.stack([camera_center(P) for P in poses])
+    axes = poses[:, 2, :3]  # optical axes in the model frame (third row of R)
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for c, d in zip(centres, axes):
+        M = np.eye(3) - np.outer(d, d)
+        A += M
+        b += M @ c
+    w = np.linalg.eigvalsh(A)
+    if w[0] > 0.05 * w[-1]:  # the axes converge: a point of closest approach exists
+        focus = np.linalg.solve(A, b)
+        reach = 0.8 * float(np.median(np.linalg.norm(centres - focus, axis=1)))
+        near = np.linalg.norm(pts - focus, axis=1) < reach
+        if (sel & near).sum() >= 20:
+            sel &= near
+    X = pts[sel]
+    if len(X) < 20:
+        return None
+    mean = X.mean(axis=0)
+    _, _, Vt = np.linalg.svd(X - mean, full_matrices=False)
+    R = Vt * np.sign(np.linalg.det(Vt))  # a rotation (det +1)
+    q = (X - mean) @ R.T
+    lo, hi = np.percentile(q, percentiles, axis=0)
+    grow = margin * (hi - lo)
+    lo, hi = lo - grow, hi + grow
+    if np.any(hi <= lo):
+        return None
+    return np.hstack([R, (-R @ mean).reshape(3, 1)]), lo, hi

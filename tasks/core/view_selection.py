@@ -23,10 +23,12 @@ Everything here is hand-written numpy (no library does it):
   points it observes (those inside the region of interest when there is one), widened by
   ``depth_margin`` (near / (1 + m), far * (1 + m)) and clipped to the z-span of the region of
   interest's corners.
-* Region of interest: with known poses in the dataset, the similarity ``roi_from_model`` is
-  fitted to the camera centres (:func:`tasks.core.geometry.umeyama`; the identity up to rounding for
-  ``sfm=known_poses``).  Without known poses a region of interest cannot be placed in an
-  arbitrary SfM frame: it is ignored with a warning.
+* Region of interest (``roi``): with known poses in the dataset, the similarity
+  ``roi_from_model`` is fitted to the camera centres (:func:`tasks.core.geometry.umeyama`;
+  the identity up to rounding for ``sfm=known_poses``).  Without known poses a region of
+  interest cannot be placed in an arbitrary SfM frame: it is ignored with a warning.  With
+  ``roi: auto`` and no dataset box, the box is found from the cameras and the SfM points
+  (:func:`tasks.core.roi.auto_roi`), for a folder of photos.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import numpy as np
 
 from tasks.core.artifacts import DatasetMeta, InputError, SparseModel, ViewSelection
 from tasks.core.geometry import camera_center
-from tasks.core.roi import box_corners_model, points_in_box, roi_transform
+from tasks.core.roi import auto_roi, box_corners_model, points_in_box, roi_transform
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +64,10 @@ DEFAULT_PARAMS: dict = {
     "depth_percentiles": [1.0, 99.0],  # robust near / far of a view's SfM point depths
     "depth_margin": 0.15,  # near / (1 + m), far * (1 + m)
     "min_depth_points": 10,  # fewer SfM points seen by a view: its depth range is NaN
+    # Region of interest: "dataset" (the dataset's box, when it has one and known poses to
+    # place it) | "auto" (the dataset's box, else one found from the cameras and the SfM
+    # points: tasks.core.roi.auto_roi) | "none"
+    "roi": "dataset",
 }
 
 
@@ -310,6 +316,28 @@ def depth_ranges(
     return near, far
 
 
+def _region_of_interest(model: SparseModel, meta: DatasetMeta | None, used, mode: str):
+    """``(roi_from_model, lo, hi)`` of ``views.roi`` (all None: no region)."""
+    if mode not in ("dataset", "auto", "none"):
+        raise InputError(f"views.roi={mode!r}: use dataset, auto or none")
+    if mode == "none":
+        return None, None, None
+    roi = roi_transform(model, meta)
+    if roi[0] is not None or mode == "dataset":
+        return roi
+    found = auto_roi(model, used)
+    if found is None:
+        log.warning("views.roi=auto: too few SfM points to find a region of interest: none")
+        return None, None, None
+    size = found[2] - found[1]
+    log.info(
+        "views.roi=auto: region of interest %.3g x %.3g x %.3g (model units) around the SfM "
+        "points seen by most views",
+        *size,
+    )
+    return found
+
+
 def select_views(
     model: SparseModel, params: dict | None = None, meta: DatasetMeta | None = None
 ) -> ViewSelection:
@@ -344,7 +372,7 @@ def select_views(
         )
     if held.any():
         log.info("views: held out for evaluation: %s", [names[i] for i in np.flatnonzero(held)])
-    roi = roi_transform(model, meta)
+    roi = _region_of_interest(model, meta, used, p["roi"])
     scores = pair_scores(model, used, p)
     sources, src_scores = rank_sources(scores, model, used, p)
     near, far = depth_ranges(model, used, p, roi if roi[0] is not None else None)

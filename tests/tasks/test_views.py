@@ -297,3 +297,49 @@ from pipeline.taskdef import task  # noqa: E402
 @task("test.dummy", version="1")
 def _dummy(params):
     return None
+
+
+def test_auto_roi_boxes_what_the_cameras_look_at_and_not_the_walls_behind():
+    """views.roi=auto without a dataset box: the cube every view looks at is inside, the wall
+    points behind it (3 m from the centre, seen by as many views as the cube) are not; with a
+    dataset box the dataset's wins; roi=none gives no region."""
+    import dataclasses
+
+    cube = ring_model(n=12, radius=2.0, n_points=3000)
+    rng = np.random.default_rng(1)
+    a = rng.uniform(0, 2 * np.pi, 1500)
+    wall = np.stack([3.0 * np.cos(a), 3.0 * np.sin(a), rng.uniform(-0.5, 1.0, 1500)], 1)
+    pts = np.vstack([cube.points_xyz, wall])
+    obs_v, obs_p, obs_uv = [cube.obs_view], [cube.obs_point], [cube.obs_uv]
+    for i, pose in enumerate(cube.cam_from_world):
+        uv, z = project(K, pose, wall)
+        idx = np.flatnonzero(z > 0)  # tracks as long as the cube's: only the distance tells
+        obs_v.append(np.full(len(idx), i))
+        obs_p.append(idx + len(cube.points_xyz))
+        obs_uv.append(uv[idx])
+    model = dataclasses.replace(
+        cube,
+        points_xyz=pts,
+        points_rgb=np.zeros((len(pts), 3), np.uint8),
+        points_error_px=np.zeros(len(pts)),
+        obs_view=np.concatenate(obs_v).astype(np.int32),
+        obs_point=np.concatenate(obs_p).astype(np.int32),
+        obs_uv=np.concatenate(obs_uv),
+    )
+    sel = views.select_views(model, P(roi="auto"), meta_of(model))
+    roi = (sel.roi_from_model, np.asarray(sel.roi_min), np.asarray(sel.roi_max))
+    assert np.asarray(sel.roi_from_model).shape == (3, 4)
+    assert points_in_box(cube.points_xyz, *roi).mean() > 0.95
+    assert not points_in_box(wall, *roi).any()
+    corners = np.asarray(roi[2]) - np.asarray(roi[1])
+    assert np.prod(corners) < 2.0 * 0.6**3 * 1.2**3  # tight: about the cube grown by 10 %
+
+    given = views.select_views(model, P(roi="auto"), meta_of(model, roi=([-0.1] * 3, [0.1] * 3)))
+    np.testing.assert_allclose(given.roi_min, [-0.1] * 3)
+    assert (
+        views.select_views(model, P(roi="none"), meta_of(model, ([-0.1] * 3, [0.1] * 3))).roi_min
+        is None
+    )
+    assert views.select_views(model, P(), meta_of(model)).roi_min is None  # default: dataset
+    with pytest.raises(InputError, match="views.roi"):
+        views.select_views(model, P(roi="box"), meta_of(model))
