@@ -119,10 +119,11 @@ def _type_of(value) -> Any:
     return Any  # None, lists, dicts: checked by the task itself
 
 
-def schema(name: str, impl: str, defaults: dict, keys=None, inert=()) -> type:
+def schema(name: str, impl: str, defaults: dict, keys=None, inert=(), untyped=()) -> type:
     """The structured config of one stage option: ``impl`` plus one field per key of
     ``defaults`` (all, or ``keys``).  ``inert``: the values that change no result (they enter
-    no key); every other value must be read by one of the option's tasks."""
+    no key); every other value must be read by one of the option's tasks.  ``untyped``: values
+    that take more than their default's type (a number or ``auto``), checked by the task."""
     fields = [("impl", str, dataclasses.field(default=impl))]
     keys = list(keys if keys is not None else defaults)
     unknown = sorted(set(inert) - set(keys))
@@ -136,7 +137,7 @@ def schema(name: str, impl: str, defaults: dict, keys=None, inert=()) -> type:
             fld = dataclasses.field(default=value)
         # ints may be given where floats are expected (e.g. fx=600)
         typ = float if _type_of(value) is float else _type_of(value)
-        fields.append((key, typ, fld))
+        fields.append((key, Any if key in untyped else typ, fld))
     cls = dataclasses.make_dataclass(name, fields)
     cls.__inert__ = tuple(inert)
     return cls

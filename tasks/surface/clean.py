@@ -121,7 +121,7 @@ def clean_mesh(
             )
         except ml.PyMeshLabException as exc:  # refuses non-manifold input
             notes.append(f"holes not closed: {exc}")
-    target = int(params["target_faces"] or 0)
+    target = target_face_count(params["target_faces"], ms.current_mesh().face_number(), notes)
     if target > 0 and ms.current_mesh().face_number() > target:
         step(
             f"decimated to {target} faces",
@@ -143,6 +143,28 @@ def clean_mesh(
         C2 = np.clip(np.rint(np.asarray(m.vertex_color_matrix())[:, :3] * 255), 0, 255)
         C2 = C2.astype(np.uint8)
     return V2, F2, C2, notes
+
+
+AUTO_FACE_SHARE = 0.25  # target_faces: auto keeps this share of the faces
+
+
+def target_face_count(value, faces: int, notes: list | None = None) -> int:
+    """``mesh.target_faces`` as a face count (0: no decimation).
+
+    ``auto``: :data:`AUTO_FACE_SHARE` of the cleaned mesh's ``faces``, edges about twice the
+    surface's own: what the hand-tuned presets chose (the built-in scene 150k of 611k faces
+    at depth 9, the temple 25k at depth 8), where the atlas carries the detail and the
+    noise-scale roughness of the finest mesh goes.
+    """
+    if value == "auto":
+        target = int(AUTO_FACE_SHARE * faces)
+        if notes is not None:
+            notes.append(f"mesh.target_faces=auto: {target} ({AUTO_FACE_SHARE:g} of {faces})")
+        return target
+    try:
+        return int(value or 0)
+    except (TypeError, ValueError):
+        raise InputError(f"mesh.target_faces={value!r}: a face count, 0 (off) or auto") from None
 
 
 def orient_coherently(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:

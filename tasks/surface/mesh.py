@@ -149,7 +149,8 @@ CLEAN_PARAMS: dict = {
     "min_component_share": 0.02,  # drop components with a bbox diagonal below this share of
     # the whole mesh's diagonal (0: keep all)
     "close_holes_max_edges": 30,  # close holes with at most this many boundary edges (0: off)
-    "target_faces": 0,  # quadric decimation to at most this many faces (0: off)
+    "target_faces": 0,  # quadric decimation to at most this many faces (0: off; auto: a
+    # quarter of the cleaned mesh's faces, tasks.surface.clean.target_face_count)
     "crop_roi": True,  # keep only faces inside the region of interest (when there is one)
     "roi_margin": 0.02,  # ... grown by this share of its size on every side
 }
@@ -164,7 +165,8 @@ EVAL_PARAMS: dict = {
 }
 
 POISSON_PARAMS: dict = {
-    "depth": 9,  # octree depth of the Poisson solve (grid of at most 2^depth cells a side)
+    "depth": 9,  # octree depth of the Poisson solve (grid of at most 2^depth cells a side), or
+    # auto: from the cloud's point spacing and noise (tasks.surface.poisson.auto_depth)
     "scale": 1.1,  # reconstruction cube / bounding cube of the points
     "samples_per_node": 1.5,  # minimum points per octree leaf (more: smoother, less detail)
     "point_weight": 4.0,  # screening weight of the interpolation term (0: plain Poisson)
@@ -245,7 +247,12 @@ BPA_KEYS = ("radii", "max_points", "orient_normals", "normal_knn", *CLEAN_KEYS)
 
 VERSION = {"poisson": "3", "delaunay": "3", "bpa": "3", "metrics": "2", "views": "2"}
 
-PoissonMeshConfig = schema("PoissonMeshConfig", "tasks.surface.mesh:plan_poisson", POISSON_PARAMS)
+PoissonMeshConfig = schema(
+    "PoissonMeshConfig",
+    "tasks.surface.mesh:plan_poisson",
+    POISSON_PARAMS,
+    untyped=("depth", "target_faces"),  # or auto
+)
 DelaunayMeshConfig = schema(
     "DelaunayMeshConfig", "tasks.surface.mesh:plan_delaunay", DELAUNAY_PARAMS
 )

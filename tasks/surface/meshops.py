@@ -85,6 +85,28 @@ def median_spacing(points: np.ndarray, max_samples: int = 20000) -> float:
     return s
 
 
+def surface_noise(points: np.ndarray, knn: int = 64, max_samples: int = 20000) -> float:
+    """Median scatter of (a deterministic subset of) the points off their local plane: the
+    square root of the smallest eigenvalue of the covariance of each sample's ``knn`` nearest
+    points.  0 for points on a plane; on a grid with Gaussian noise off it, 0.96 of the
+    noise's sigma at a quarter of the spacing, 0.91 at one spacing, 0.76 at two (the
+    neighbourhood is then too thin to hold the scatter); a sphere of 70 spacings' radius
+    reads 0.04 spacings."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    k = min(max(4, int(knn)), len(P))
+    if len(P) < 4:
+        return 0.0
+    step = max(1, len(P) // max_samples)
+    _, idx = cKDTree(P).query(P[::step], k=k, workers=1)
+    nb = P[idx]  # (S, k, 3)
+    nb = nb - nb.mean(axis=1, keepdims=True)
+    cov = np.einsum("ski,skj->sij", nb, nb) / k
+    lam = np.linalg.eigvalsh(cov)[:, 0]
+    return float(np.sqrt(max(float(np.median(lam)), 0.0)))
+
+
 def local_spacing(points: np.ndarray, knn: int = 8, tree=None) -> np.ndarray:
     """(P,) each point's own spacing: the median nearest-neighbour distance of its ``knn``
     nearest points (itself included), so one isolated point does not set it."""

@@ -3,6 +3,8 @@ is far from the points, cropped and cleaned (the method: :mod:`tasks.surface.mes
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from pipeline.artifacts import InputError, Progress
@@ -16,8 +18,39 @@ from tasks.surface.meshops import (
     keep_vertices,
     local_spacing,
     median_spacing,
+    surface_noise,
 )
 from tasks.surface.normals import oriented_normals
+
+log = logging.getLogger(__name__)
+
+# depth: auto (see auto_depth)
+AUTO_MIN_DEPTH, AUTO_MAX_DEPTH = 6, 10
+AUTO_CELL_SPACINGS = 2.0  # an octree cell spans at least this many point spacings ...
+AUTO_CELL_NOISE = 4.0  # ... and this many standard deviations of the surface noise
+
+
+def auto_depth(points: np.ndarray, scale: float) -> tuple[int, str]:
+    """Octree depth for a cloud (``mesh.depth=auto``) and the sentence that says why.
+
+    The finest cell worth solving for is what the cloud resolves: no smaller than
+    :data:`AUTO_CELL_SPACINGS` median point spacings (finer cells have no point to hold
+    them) nor :data:`AUTO_CELL_NOISE` times the surface noise (finer cells carry the noise
+    as bumps); the depth is the octree level whose cell, over the reconstruction cube
+    (``scale`` times the cloud's largest side), comes nearest to it, within
+    :data:`AUTO_MIN_DEPTH`..:data:`AUTO_MAX_DEPTH`.
+    """
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    spacing = median_spacing(P)
+    noise = surface_noise(P)
+    cell = max(AUTO_CELL_SPACINGS * spacing, AUTO_CELL_NOISE * noise)
+    cube = float(scale) * float(np.max(P.max(axis=0) - P.min(axis=0)))
+    depth = int(np.clip(np.round(np.log2(cube / cell)), AUTO_MIN_DEPTH, AUTO_MAX_DEPTH))
+    why = (
+        f"mesh.depth=auto: {depth} (cells of {cube / 2**depth:.3g} over a cube of {cube:.3g}; "
+        f"the cloud resolves {cell:.3g}: point spacing {spacing:.3g}, surface noise {noise:.3g})"
+    )
+    return depth, why
 
 
 def poisson_mesh(
@@ -37,10 +70,20 @@ def poisson_mesh(
 
     p = params
     P = check_cloud(cloud, "poisson")
-    depth = int(p["depth"])
+    chosen = None
+    if p["depth"] == "auto":
+        depth, chosen = auto_depth(P, float(p["scale"]))
+        log.info(chosen)
+    else:
+        try:
+            depth = int(p["depth"])
+        except (TypeError, ValueError):
+            raise InputError(f"mesh.depth={p['depth']!r}: an octree depth 4..14 or auto") from None
     if not 4 <= depth <= 14:
         raise InputError(f"mesh.depth={depth} but expected 4..14 (octree depth)")
     N, notes = oriented_normals(cloud, model, p["orient_normals"], int(p["normal_knn"]), progress)
+    if chosen:
+        notes.append(chosen)
     o3d = import_open3d()
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
     pcd.normals = o3d.utility.Vector3dVector(N)

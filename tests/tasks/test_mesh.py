@@ -116,6 +116,42 @@ def test_poisson_of_a_sphere_is_watertight_with_its_area_and_volume():
     assert not any("built in" in n for n in mesh.notes)
 
 
+def test_auto_depth_follows_the_spacing_and_the_noise():
+    """A 1 m square grid of spacing 1/256 m: cells of 2 spacings -> depth log2(1.1 * 128) ~ 7;
+    the same grid with 4 mm of noise off the plane: cells of 4 noise sigmas -> depth 6 (the
+    floor); noise far below the spacing changes nothing; the sentence names the figures."""
+    from tasks.surface.poisson import auto_depth
+
+    g = np.arange(256) / 256.0
+    u, v = np.meshgrid(g, g)
+    plane = np.stack([u.ravel(), v.ravel(), np.zeros(u.size)], 1)
+    depth, why = auto_depth(plane, 1.1)
+    assert depth == 7 and "point spacing 0.0039" in why and "surface noise 0" in why
+    rng = np.random.default_rng(0)
+    quiet = plane + np.c_[np.zeros((len(plane), 2)), rng.normal(0, 1e-4, len(plane))]
+    assert auto_depth(quiet, 1.1)[0] == 7
+    noisy = plane + np.c_[np.zeros((len(plane), 2)), rng.normal(0, 4e-3, len(plane))]
+    assert meshops.surface_noise(noisy) == pytest.approx(4e-3, rel=0.15)
+    assert auto_depth(noisy, 1.1)[0] == 6
+    # finer sampling of the same square: one level deeper
+    g2 = np.arange(512) / 512.0
+    u2, v2 = np.meshgrid(g2, g2)
+    fine = np.stack([u2.ravel(), v2.ravel(), np.zeros(u2.size)], 1)
+    assert auto_depth(fine, 1.1)[0] == 8
+
+
+def test_auto_target_faces_is_a_quarter_and_bad_values_are_clear():
+    notes: list = []
+    assert clean.target_face_count("auto", 600_000, notes) == 150_000
+    assert "target_faces=auto: 150000" in notes[0]
+    assert clean.target_face_count(0, 10) == 0 and clean.target_face_count(None, 10) == 0
+    assert clean.target_face_count(25000, 10) == 25000
+    with pytest.raises(InputError, match="target_faces='many'"):
+        clean.target_face_count("many", 10)
+    with pytest.raises(InputError, match="mesh.depth='deep'"):
+        poisson_mesh(sphere_cloud(), poisson_p(depth="deep"), camera_model())
+
+
 def test_orientation_by_visibility_makes_normals_face_the_cameras():
     cloud = sphere_cloud(3000)
     centres = CAMS
