@@ -142,7 +142,9 @@ def test_too_few_images_and_mixed_sizes_fail_clearly_and_keep_the_cache(tmp_path
     )
     assert proc.returncode == 1
     assert f"{first.name} is 320x240" in proc.stdout and "Traceback" not in proc.stdout
-    assert "camera_mode=per_image" in proc.stdout
+    # the poses file gives all views one camera: the message names it and what to do
+    assert "templeR_par.txt gives them one camera" in proc.stdout
+    assert "dataset.calibration=null and dataset.poses=null" in proc.stdout
 
     # two usable images: the third is emptied
     first.write_bytes(b"")

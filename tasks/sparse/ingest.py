@@ -28,14 +28,15 @@ differ in size, or when the given intrinsics put the principal point outside the
 Decoding is Pillow's (it detects truncated JPEGs, which OpenCV decodes silently into grey).
 EXIF orientation: photos without calibration are turned upright as their EXIF orientation
 tag says (``ImageOps.exif_transpose``), so a portrait phone photo is a portrait image and
-its upright size is the one the camera groups and the size check see (a mix of portrait and
-landscape photos of one camera then needs ``dataset.camera_mode=per_image``).  Where the
-dataset gives calibration (``K.txt``, ``*_par.txt``, a COLMAP model; the RGB-D and stereo
-datasets always do) the pixels stay as stored, with a warning naming each file whose tag is
-not applied: a calibration is measured on a pixel grid, and COLMAP, whose ``cameras.txt``
-these often are, never rotates pixels (it reads the tag only to orient its features, so
-that one camera model serves every orientation).  The dataset says which
-(``ViewInput.exif_orientation``).
+its upright size is the one the camera groups and the size check see (in the folder
+dataset's default ``camera_mode=exif`` portrait and landscape photos of one camera are two
+camera groups; in ``single`` mode they are refused, with a message naming the other
+modes).  Where the dataset gives calibration (``K.txt``, ``*_par.txt``, a COLMAP model;
+the RGB-D and stereo datasets always do) the pixels stay as stored, with a warning naming
+each file whose tag is not applied: a calibration is measured on a pixel grid, and COLMAP,
+whose ``cameras.txt`` these often are, never rotates pixels (it reads the tag only to
+orient its features, so that one camera model serves every orientation).  The dataset says
+which (``ViewInput.exif_orientation``).
 """
 
 from __future__ import annotations
@@ -145,20 +146,36 @@ def _check_image_sides(images: list[ImageArtifact], usable: list[int], shown: di
     )
 
 
-def _check_sizes(group: str, sizes: dict[tuple, list[str]]) -> None:
-    """InputError when one camera group mixes image sizes (``sizes``: (w, h) -> views)."""
+def _check_sizes(group: str, sizes: dict[tuple, list[str]], intrinsics_from: str = "") -> None:
+    """InputError when one camera group mixes image sizes (``sizes``: (w, h) -> views).
+
+    Without a given calibration only ``dataset.camera_mode=single`` puts photos of several
+    sizes in one group (the default, exif, has the size in its key): the message names the
+    modes that give each size its own camera.  With one (``intrinsics_from``, the file), the
+    images must be those it was measured on."""
     if len(sizes) <= 1:
         return
     common = max(sizes, key=lambda s: len(sizes[s]))
     odd = [(s, views) for s, views in sizes.items() if s != common]
     (w, h), views = odd[0]
-    hint = (
-        " They are one size turned by 90 degrees (portrait and landscape photos, turned "
-        "upright by their EXIF orientation?): set dataset.camera_mode=per_image to give each "
-        "its own camera."
-        if (h, w) == common
-        else " Resize them, or set dataset.camera_mode=per_image to give each its own camera."
+    modes = (
+        "set dataset.camera_mode=exif (the default: one camera per EXIF make, model, focal "
+        "length and image size) or dataset.camera_mode=per_image (one camera per image)"
     )
+    if intrinsics_from:
+        # per_image would not help: each view would get the K of another size
+        hint = (
+            f" {intrinsics_from} gives them one camera, measured on one image size: use the "
+            "images it was measured on, or set dataset.calibration=null and dataset.poses=null "
+            "to do without it (one camera per EXIF make, model, focal length and size)."
+        )
+    elif (h, w) == common:
+        hint = (
+            " They are one size turned by 90 degrees (portrait and landscape photos, turned "
+            f"upright by their EXIF orientation?): {modes}."
+        )
+    else:
+        hint = f" Resize them, or {modes}."
     raise InputError(
         f"images of different sizes in camera group {group!r}: {len(sizes[common])} are "
         f"{common[0]}x{common[1]} (e.g. {sizes[common][0]}) but {views[0]} is {w}x{h}.{hint}"
@@ -226,7 +243,7 @@ def summarize(params, meta: DatasetMeta, images: list[ImageArtifact]) -> Dataset
         im = images[i]
         by_group.setdefault(meta.camera_group[i], {}).setdefault(im.size, []).append(shown[im.name])
     for group, sizes in by_group.items():
-        _check_sizes(group, sizes)
+        _check_sizes(group, sizes, params["intrinsics_from"])
     keep = usable
     K = np.array(meta.K, dtype=np.float64)
     for i in keep:

@@ -424,8 +424,77 @@ def _group_cameras(
                 f"camera group {g!r}: no known K, {p['camera_model']} with focal "
                 f"{p['focal_factor']} * {max(w, h)} px to start"
             )
+        elif not fixed:
+            log.info(
+                "camera group %r (%d views): %s from the dataset's focal %.1f px, refined",
+                g,
+                len(members),
+                p["camera_model"],
+                0.5 * (K[0, 0] + K[1, 1]),
+            )
     view_camera = [order.index(g) for g in groups]
     return cameras, view_camera, notes
+
+
+# A focal prior (a K that is not held fixed: the photos' EXIF focal, or a calibration the
+# dataset lets SfM refine) is trusted only when at least this share of the verified pairs of
+# its views that were verified with K agree with it (COLMAP's configuration CALIBRATED: the
+# essential matrix at the prior focal keeps 95 % of the fundamental matrix's inliers; else
+# UNCALIBRATED).  Measured: Sceaux at 1/4 and 1/5 size with EXIF priors 1.4 % and 0.0 % off
+# the calibrated focal, 51 of 54 pairs CALIBRATED (94 %); lund, whose EXIF says a 35 mm
+# equivalent of 35 mm where SfM finds about 26 mm (1035 px against 759-787 px), 60 of 226
+# (27 %), and mapping with that prior trusted registers 2 of its 29 views (all 29 without).
+PRIOR_MIN_CALIBRATED_SHARE = 0.5
+# Fewer such pairs than this are no evidence either way: the prior stays trusted.
+PRIOR_MIN_PAIRS = 3
+
+
+def check_focal_priors(
+    cameras: list[pycolmap.Camera],
+    view_camera: list[int],
+    matches: Matches,
+    constant: set[int],
+    group_names: Sequence[str] | None = None,
+) -> list[str]:
+    """Stop trusting the focal priors that the verified pairs disagree with.
+
+    A camera with a prior (``has_prior_focal_length``) that is not held fixed (its id not in
+    ``constant``) keeps it when at least :data:`PRIOR_MIN_CALIBRATED_SHARE` of the verified
+    pairs of its views, among those verified with both views' K, are CALIBRATED.  Else its
+    ``has_prior_focal_length`` is cleared: its prior focal stays the starting value, and
+    registration estimates the focal (COLMAP's uncalibrated route) instead of assuming a
+    wrong one, with which it registers next to nothing.  Returns the notes, one per
+    camera whose prior is dropped, naming it by ``group_names[camera index]`` (cameras are
+    changed in place).
+    """
+    calibrated = int(pycolmap.TwoViewGeometryConfiguration.CALIBRATED)
+    uncalibrated = int(pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED)
+    verified = np.diff(matches.offsets) > 0 if len(matches.pair_ids) else np.zeros(0, bool)
+    counts = {ci: [0, 0] for ci in range(len(cameras))}
+    for (i, j), config, ok in zip(matches.pair_ids, matches.config, verified):
+        if not ok or int(config) not in (calibrated, uncalibrated):
+            continue
+        ci, cj = view_camera[int(i)], view_camera[int(j)]
+        if not (cameras[ci].has_prior_focal_length and cameras[cj].has_prior_focal_length):
+            continue
+        for c in {ci, cj}:
+            counts[c][0] += int(config) == calibrated
+            counts[c][1] += 1
+    notes = []
+    for ci, cam in enumerate(cameras):
+        agree, total = counts[ci]
+        if not cam.has_prior_focal_length or cam.camera_id in constant:
+            continue
+        if total < PRIOR_MIN_PAIRS or agree >= PRIOR_MIN_CALIBRATED_SHARE * total:
+            continue
+        cam.has_prior_focal_length = False
+        name = repr(group_names[ci]) if group_names else str(cam.camera_id)
+        notes.append(
+            f"camera group {name}: its focal prior {cam.mean_focal_length():.1f} px disagrees "
+            f"with the photos (only {agree} of {total} verified pairs fit it): the focal is "
+            "estimated from the matches instead"
+        )
+    return notes
 
 
 def _sample_colours(
@@ -984,11 +1053,16 @@ def map_incremental(
 ) -> SparseModel:
     """Incremental structure from motion (pycolmap ``incremental_mapping``).
 
-    Cameras: one per ``meta.camera_group``.  A group with a finite ``meta.K`` starts from it
-    (``has_prior_focal_length``); with ``meta.calibration_fixed`` (or ``refine_intrinsics``
-    False) it is a PINHOLE camera held fixed in registration and bundle adjustment.  A group
-    without K gets ``camera_model`` with focal ``focal_factor * max(w, h)`` and its centre at
-    the image centre, refined (focal and distortion; the principal point stays fixed).
+    Cameras: one per ``meta.camera_group``, each refined on its own.  A group with a finite
+    ``meta.K`` (a given calibration, or the focal prior of its photos' EXIF, which the folder
+    dataset puts there with the principal point at the image centre) starts from it
+    (``has_prior_focal_length``, as COLMAP's EXIF priors: registration then uses the focal
+    instead of estimating it); with ``meta.calibration_fixed`` (or ``refine_intrinsics``
+    False) it is a PINHOLE camera held fixed in registration and bundle adjustment, else
+    ``camera_model`` refined from there, its prior trusted only where the verified pairs
+    agree with it (:func:`check_focal_priors`).  A group without K gets ``camera_model`` with focal
+    ``focal_factor * max(w, h)`` and its centre at the image centre, refined (focal and
+    distortion; the principal point stays fixed).
 
     The largest model (most registered views, then most points) is returned; the others are
     listed in ``other_models`` (their registered counts) and ``notes``.  Seeded and, with
@@ -1007,6 +1081,8 @@ def map_incremental(
     cameras, view_camera, notes = _group_cameras(features, meta, p, fixed=not refine)
     # Held fixed: cameras with a known K when not refining; the others are refined.
     constant = {c.camera_id for c in cameras if not refine and c.has_prior_focal_length}
+    groups = list(dict.fromkeys(meta.camera_group)) if meta.camera_group else None
+    notes += check_focal_priors(cameras, view_camera, matches, constant, groups)
     refine_any = len(constant) < len(cameras)
     if constant and refine_any:
         notes.append("intrinsics held fixed only for the camera groups with a known K")
@@ -1377,8 +1453,9 @@ def write_points_picture(model: SparseModel, path: Path, max_points: int = 30000
 # Stage wiring: config schemas and planners (declarative; the engine runs the tasks)
 # ------------------------------------------------------------------------------------------
 
-# map 2: fewer than MIN_REGISTERED_VIEWS registered views stop the run
-VERSION = {"extract": "1", "match": "1", "map": "2", "triangulate": "1", "metrics": "2"}
+# map 2: fewer than MIN_REGISTERED_VIEWS registered views stop the run; 3: a focal prior
+# the verified pairs disagree with is not trusted (check_focal_priors)
+VERSION = {"extract": "1", "match": "1", "map": "3", "triangulate": "1", "metrics": "2"}
 
 # What each task reads (a matching option must not re-extract features).
 EXTRACT_KEYS = (

@@ -122,11 +122,18 @@ def test_list_images_skips_other_files_with_warning(tmp_path, caplog):
 def test_folder_meta_reads_calibration(tmp_path):
     k = tmp_path / "K.txt"
     k.write_text("2905.88 0 1416\n0 2905.88 1064\n0 0 1\n")
-    params = {"names": ["a", "b", "c"], **defaults(FolderDatasetConfig, path=str(tmp_path))}
+    params = {
+        "names": ["a", "b", "c"],
+        "cameras": None,  # a given calibration: the planner reads no EXIF
+        **defaults(FolderDatasetConfig, path=str(tmp_path)),
+    }
     meta = read_folder_meta(params, calibration=str(k))
     assert meta.calibration_fixed and not meta.poses_known
     np.testing.assert_allclose(meta.K[2, 0, 2], 1416.0)
-    assert meta.camera_group == ["default"] * 3 and meta.source == "folder of 3 images"
+    # the default camera mode (exif): the views of one given K share its camera
+    assert meta.camera_group == ["calibration"] * 3 and meta.source == "folder of 3 images"
+    single = read_folder_meta({**params, "camera_mode": "single"}, calibration=str(k))
+    assert single.camera_group == ["default"] * 3
     per_image = read_folder_meta({**params, "camera_mode": "per_image"})
     assert per_image.camera_group == ["a", "b", "c"]
 
