@@ -85,6 +85,7 @@ NEEDS_DATA = {
 # dict sets several values of the section together (values that are only valid as a set).
 ALTERNATIVES = {
     "views.roi": "none",  # the base (indoor) has the dataset's box: none drops it
+    "evaluate.without_holdout": "skip",  # the base holds views out: skip changes nothing
     "dataset.extensions": [".png"],
     "dataset.calibration": None,
     "dataset.poses": None,

@@ -60,6 +60,9 @@ DEFAULT_PARAMS: dict = {
     # rays per pixel side: a camera pixel integrates over its area; the render averages
     # supersample^2 rays and a pixel is covered when all of them meet textured faces
     "supersample": 2,
+    # no view held out: "error" (a plan error saying to set views.holdout) | "skip" (nothing
+    # is evaluated: a preset that evaluates whenever the user holds views out)
+    "without_holdout": "error",
 }
 
 VERSION = {"view": "2", "metrics": "2"}
@@ -302,7 +305,12 @@ def heldout_metrics(views: list[HeldoutView]) -> dict:
 # Stage wiring
 # ------------------------------------------------------------------------------------------
 
-HeldoutConfig = schema("HeldoutConfig", "tasks.analysis.heldout:plan_heldout", DEFAULT_PARAMS)
+HeldoutConfig = schema(
+    "HeldoutConfig",
+    "tasks.analysis.heldout:plan_heldout",
+    DEFAULT_PARAMS,
+    inert=("without_holdout",),  # planning only: whether there is anything to evaluate
+)
 CONFIGS = {("evaluate", "heldout"): HeldoutConfig}
 
 
@@ -341,6 +349,11 @@ def plan_heldout(cfg: dict, g) -> EvaluateOutput:
     model = g.stage("sfm").model
     sel = g.value(g.stage("views").selection)
     held = [n for n, h in zip(sel.names, held_out_of(sel)) if h]
+    if not held and cfg["without_holdout"] == "skip":
+        log.info("evaluate=heldout: no view held out (views.holdout): nothing to evaluate")
+        return EvaluateOutput(views={}, metrics=None)
+    if cfg["without_holdout"] not in ("error", "skip"):
+        raise PlanError(f"evaluate.without_holdout={cfg['without_holdout']!r}: error or skip")
     if not held:
         raise PlanError(
             "evaluate=heldout compares renders with held-out photos, but no view is held out: "

@@ -155,4 +155,4 @@ class EvaluateOutput:
     """``evaluate``: held-out views rendered and scored."""
 
     views: dict[str, Node]  # HeldoutView by view name
-    metrics: Node  # Metrics (heldout.*)
+    metrics: Node | None  # Metrics (heldout.*); None: no view held out, nothing evaluated

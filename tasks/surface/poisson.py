@@ -26,8 +26,13 @@ log = logging.getLogger(__name__)
 
 # depth: auto (see auto_depth)
 AUTO_MIN_DEPTH, AUTO_MAX_DEPTH = 6, 10
-AUTO_CELL_SPACINGS = 2.0  # an octree cell spans at least this many point spacings ...
-AUTO_CELL_NOISE = 4.0  # ... and this many standard deviations of the surface noise
+# An octree cell spans at least this many point spacings and this many standard deviations
+# of the surface noise.  Measured: the built-in scene's fused cloud (spacing 0.0043, noise
+# 0.0026 model units over a cube of 5.6) -> depth 9, the temple's (0.28 mm, 0.32 mm over
+# 0.18 m) -> depth 8: the depths chosen by hand from sweeps (tasks/surface/mesh.py and
+# conf/experiment/temple.yaml).
+AUTO_CELL_SPACINGS = 2.0
+AUTO_CELL_NOISE = 2.0
 
 
 def auto_depth(points: np.ndarray, scale: float) -> tuple[int, str]:

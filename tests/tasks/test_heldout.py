@@ -245,13 +245,28 @@ def test_plan_refuses_a_run_without_held_out_views():
         ho.plan_heldout({**cfg, "ssim_window": 4}, g)
 
 
+def test_plan_without_held_out_views_plans_nothing_when_told_to_skip(caplog):
+    g, cfg = _graph([False, False])
+    before = len(g.nodes)  # the stand-ins of the upstream outputs
+    caplog.set_level("INFO", logger="tasks.analysis.heldout")
+    out = ho.plan_heldout({**cfg, "without_holdout": "skip"}, g)
+    assert out.views == {} and out.metrics is None and len(g.nodes) == before
+    assert "nothing to evaluate" in caplog.text
+    with pytest.raises(PlanError, match="without_holdout='never'"):
+        ho.plan_heldout({**cfg, "without_holdout": "never"}, g)
+    # with a view held out, skip evaluates as usual
+    g, cfg = _graph([False, True])
+    assert list(ho.plan_heldout({**cfg, "without_holdout": "skip"}, g).views) == ["b"]
+
+
 def test_plan_maps_one_task_per_held_out_view():
     g, cfg = _graph([False, True], images=("a", "b"))
     out = ho.plan_heldout(cfg, g)
     assert isinstance(out, EvaluateOutput) and list(out.views) == ["b"]
     node = out.views["b"]
     assert node.label == "heldout.view[b]" and node.view == "b" and node.name == "heldout.view"
-    assert set(node.params) == set(ho.VIEW_KEYS) == set(cfg)  # the schema's values, no more
+    # the schema's values but the planner's own, no more
+    assert set(node.params) == set(ho.VIEW_KEYS) == set(cfg) - {"without_holdout"}
     ingest, texture = g.stage("ingest"), g.stage("texture")
     assert (
         node.inputs["image"] is ingest.images["b"] and node.inputs["textured"] is texture.textured

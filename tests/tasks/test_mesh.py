@@ -118,8 +118,9 @@ def test_poisson_of_a_sphere_is_watertight_with_its_area_and_volume():
 
 def test_auto_depth_follows_the_spacing_and_the_noise():
     """A 1 m square grid of spacing 1/256 m: cells of 2 spacings -> depth log2(1.1 * 128) ~ 7;
-    the same grid with 4 mm of noise off the plane: cells of 4 noise sigmas -> depth 6 (the
-    floor); noise far below the spacing changes nothing; the sentence names the figures."""
+    the same grid with 12 mm of noise off the plane: cells of 2 (estimated) noise sigmas ->
+    depth 6 (the floor); noise below the spacing changes nothing; the sentence names the
+    figures."""
     from tasks.surface.poisson import auto_depth
 
     g = np.arange(256) / 256.0
@@ -132,7 +133,9 @@ def test_auto_depth_follows_the_spacing_and_the_noise():
     assert auto_depth(quiet, 1.1)[0] == 7
     noisy = plane + np.c_[np.zeros((len(plane), 2)), rng.normal(0, 4e-3, len(plane))]
     assert meshops.surface_noise(noisy) == pytest.approx(4e-3, rel=0.15)
-    assert auto_depth(noisy, 1.1)[0] == 6
+    assert auto_depth(noisy, 1.1)[0] == 7  # 2 sigmas ~ 2 spacings: the same cell
+    noisier = plane + np.c_[np.zeros((len(plane), 2)), rng.normal(0, 12e-3, len(plane))]
+    assert auto_depth(noisier, 1.1)[0] == 6
     # finer sampling of the same square: one level deeper
     g2 = np.arange(512) / 512.0
     u2, v2 = np.meshgrid(g2, g2)
