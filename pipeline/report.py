@@ -7,18 +7,25 @@ ground truth's ``objects.json``) is shown as tables under its export name, every
 picture (``.png``, ``.jpg``, ``.gif``, ``.svg``, ``.webp``; also those inside an exported
 folder) is shown under the stage that exported it, every other export is listed as a link.
 
-Sections: summary (status, times, tasks computed / cached), the failure paragraph of a failed
-run, the sweep (when the run is a job of a Hydra multirun), the metrics (grouped by the prefix
-of their dotted names), the pictures by stage, the exported JSON documents (measurements),
-the other exported files,
-the tasks (per stage, then each task with status, seconds and key) and the configuration
-(YAML).
+The first screen (1400 x 900) shows the result before any table: a title line (status,
+experiment, run folder), the failure paragraph of a failed run, the run's model in a 3D viewer
+(:mod:`pipeline.viewer`: the textured mesh, else the vertex-coloured or plain mesh, else the
+point cloud) beside the headline figures in words and units (:func:`headline`: views
+registered, points, faces, texture, held-out PSNR / SSIM, scale and its source, time, and the
+measured objects with their dimensions, area and volume in readable units), then a strip of
+the main pictures (:func:`main_pictures`).  Below: the sweep (when the run is a job of a
+Hydra multirun), every picture by stage, then folded (``<details>``): the metrics (grouped by
+the prefix of their dotted names), the exported JSON documents (measurements), the exported
+files, the tasks (per stage, then each task with status, seconds and key) and the
+configuration (the run's facts and the YAML).
 
 Pictures are referenced by relative URLs, not embedded as ``data:`` URIs: they are files of
 the run folder already, so the page stays a few tens of kB instead of duplicating every
 picture (a run exports megabytes of them), and a picture a stage rewrites is what the page
 shows.  The page needs its folder beside it, which is how a run folder is kept and copied.
-No external CSS, JavaScript or fonts: the page reads the same offline.
+No external CSS, JavaScript or fonts: the page reads the same offline; the viewer's script
+and data are files of ``report_files/`` (``viewer.js``, ``model.js``), loaded by
+``<script src>`` (which a browser allows from ``file://``, unlike ``fetch()``).
 
 Sweeps: a run folder whose parent holds ``multirun.yaml`` is a job of a Hydra multirun
 (``outputs/sweeps/<time>/<job num>/``).  The swept parameters are the sweep overrides of
@@ -44,6 +51,8 @@ from urllib.parse import quote
 
 import numpy as np
 from PIL import Image
+
+from pipeline import viewer as viewer_pkg
 
 log = logging.getLogger(__name__)
 
@@ -292,6 +301,48 @@ figcaption { font-size: 12px; color: var(--muted); margin-top: 4px; word-break: 
 .error { border-left: 4px solid #b3261e; background: #fbeaea; padding: 8px 14px;
          white-space: pre-wrap; }
 details summary { cursor: pointer; color: var(--accent); margin: 6px 0; }
+header h1 { margin: 16px 0 2px; }
+header .sub { margin: 0 0 12px; color: var(--muted); font-size: 13px; }
+header .sub code { font-size: 12px; }
+section > details > summary { list-style: none; margin: 0; }
+section > details > summary::-webkit-details-marker { display: none; }
+section > details > summary h2 { color: var(--fg); }
+section > details > summary h2::before { content: "\25B8"; display: inline-block; width: 18px;
+  color: var(--accent); }
+section > details[open] > summary h2::before { content: "\25BE"; }
+section > details > summary h2 .muted { font-size: 13px; font-weight: 400; }
+.hero { display: grid; grid-template-columns: minmax(0, 1fr) 470px; gap: 20px;
+        align-items: start; }
+.hero.single { grid-template-columns: minmax(0, 1fr); }
+.viewer { position: relative; background: #212529; border-radius: 6px; overflow: hidden; }
+.viewer canvas { display: block; width: 100%; height: 520px; cursor: grab;
+                 touch-action: none; }
+.viewer canvas:active { cursor: grabbing; }
+.viewer-status { position: absolute; inset: 0; display: flex; align-items: center;
+                 justify-content: center; color: #d7dde2; padding: 20px; text-align: center; }
+.viewer-reset { position: absolute; top: 10px; right: 10px; font: 12px system-ui, sans-serif;
+                color: #e9edf0; background: rgba(255, 255, 255, 0.12); border: 1px solid
+                rgba(255, 255, 255, 0.25); border-radius: 4px; padding: 4px 10px;
+                cursor: pointer; }
+.viewer-reset:hover { background: rgba(255, 255, 255, 0.22); }
+.viewer-note { font-size: 12px; color: var(--muted); margin: 6px 0 0; }
+.headline { background: var(--bg2); border-radius: 6px; padding: 12px 16px 8px; }
+.headline dl { display: grid; grid-template-columns: max-content minmax(0, 1fr);
+               gap: 7px 14px; margin: 0; }
+.headline dt { color: var(--muted); }
+.headline dd { margin: 0; }
+.headline h3 { margin: 14px 0 4px; font-size: 14px; }
+.headline table.objects { width: 100%; margin: 0 0 6px; }
+.headline table.objects td, .headline table.objects th { padding: 3px 5px; }
+.headline table.objects { font-size: 13px; }
+.headline table.objects th { background: #e7ebee; }
+.headline table.objects td.num, .headline table.objects th { white-space: nowrap; }
+.headline td.unc { color: var(--muted); font-size: 12px; padding-left: 0;
+                   vertical-align: baseline; }
+.headline table.objects td { vertical-align: baseline; }
+.strip { display: flex; gap: 12px; margin: 16px 0 4px; overflow-x: auto; }
+.strip figure { flex: 0 0 auto; padding: 4px; }
+.strip img { height: 160px; width: auto; max-width: none; }
 """
 
 
@@ -508,8 +559,328 @@ def _file_size(n: int | None) -> str:
 # ------------------------------------------------------------------------------------------
 
 
-def render_run(content: RunContent, sweep_html: str = "") -> str:
-    """The HTML of a run's report (pictures referenced relative to the run folder)."""
+# ------------------------------------------------------------------------------------------
+# The first screen: the model, the headline figures in words and units, the main pictures
+# ------------------------------------------------------------------------------------------
+
+
+def _count(n) -> str:
+    return f"{int(round(n)):,}"
+
+
+def _duration(seconds: float) -> str:
+    s = float(seconds)
+    if s < 60:
+        return f"{s:.1f} s"
+    m, sec = divmod(int(round(s)), 60)
+    if m < 60:
+        return f"{m} min {sec:02d} s"
+    h, m = divmod(m, 60)
+    return f"{h} h {m:02d} min"
+
+
+def _sig(v: float, digits: int = 3) -> str:
+    """``v`` to ``digits`` significant digits, without an exponent for everyday sizes."""
+    if v == 0 or not math.isfinite(v):
+        return _fmt(v)
+    decimals = max(0, digits - 1 - int(math.floor(math.log10(abs(v)))))
+    return f"{v:,.{decimals}f}" if abs(v) >= 1e-4 else f"{v:.{digits}g}"
+
+
+# (unit, factor from the SI unit) by quantity: the first whose value is at least 1 (else the
+# last); metres give cm below 1 m and mm below 1 cm.
+_LENGTH_UNITS = [("m", 1.0), ("cm", 1e-2), ("mm", 1e-3)]
+_AREA_UNITS = [("m²", 1.0), ("cm²", 1e-4), ("mm²", 1e-6)]
+_VOLUME_UNITS = [("m³", 1.0), ("L", 1e-3), ("cm³", 1e-6), ("mm³", 1e-9)]
+
+
+def _unit_for(values, units: list) -> tuple[str, float]:
+    vals = [abs(v) for v in values if _is_number(v) and math.isfinite(v) and v != 0]
+    ref = max(vals) if vals else 1.0
+    for name, f in units:
+        if ref >= f:
+            return name, f
+    return units[-1]
+
+
+def _quantity(values, quantity: str, metric: bool, units: str) -> tuple[list[str], str]:
+    """Values as strings in one readable unit for ``quantity`` (length, area, volume), and the
+    unit; in arbitrary units the values as they are, the unit named after the model's."""
+    if not metric:
+        short = {"length": "", "area": "²", "volume": "³"}[quantity]
+        return [_sig(v) if _is_number(v) else "" for v in values], f"{units}{short}".strip()
+    table = {"length": _LENGTH_UNITS, "area": _AREA_UNITS, "volume": _VOLUME_UNITS}[quantity]
+    name, f = _unit_for(values, table)
+    return [_sig(v / f) if _is_number(v) else "" for v in values], name
+
+
+def _first_number(d: dict, *keys) -> float | None:
+    for k in keys:
+        if _is_number(d.get(k)):
+            return float(d[k])
+    return None
+
+
+def _objects(doc: dict) -> list[dict]:
+    """The measured objects of a ``measurements.json`` document, each as
+    ``{"name", "dims": [..], "dims_unc": [..], "area", "volume", "note"}`` (None where absent).
+
+    Reads what the measure stage writes (``objects``: a list, or a dict by name; per object
+    ``dimensions`` {length, width, height} or ``dims_m`` / ``dims``, ``area`` / ``area_m2``,
+    ``volume`` / ``volume_m3``, ``uncertainty``) and names an object by its ground-truth match
+    (``gt_name``) when there is one."""
+    objs = doc.get("objects") if isinstance(doc, dict) else None
+    if isinstance(objs, dict):
+        objs = [{"name": k, **v} for k, v in objs.items() if isinstance(v, dict)]
+    if not isinstance(objs, list):
+        return []
+    out = []
+    for i, o in enumerate(objs):
+        if not isinstance(o, dict):
+            continue
+        dims = o.get("dimensions")
+        unc = o.get("uncertainty") if isinstance(o.get("uncertainty"), dict) else {}
+        dims_unc = None
+        if isinstance(dims, dict):
+            keys = [k for k in ("length", "width", "height") if k in dims] or list(dims)
+            dims_unc = [unc.get(k) for k in keys]
+            dims = [dims[k] for k in keys]
+        else:
+            dims = o.get("dims_m", o.get("dims"))
+        if not (isinstance(dims, list) and all(_is_number(d) for d in dims)):
+            dims = None
+
+        name = str(o.get("gt_name") or o.get("name") or f"object {i}")
+        note = str(o.get("name")) if o.get("gt_name") and o.get("name") else ""
+        out.append(
+            {
+                "name": name,
+                "note": note,
+                "dims": dims,
+                "dims_unc": dims_unc,
+                "area": _first_number(o, "area", "area_m2"),
+                "volume": _first_number(o, "volume", "volume_m3"),
+                "volume_problem": o.get("volume_problem"),
+            }
+        )
+    return out
+
+
+def _objects_table(doc: dict) -> str:
+    objs = _objects(doc)
+    if not objs:
+        return ""
+    units = str(doc.get("units", "") or "")
+    metric = units == "m" or doc.get("metric") is True
+    all_dims = [d for o in objs for d in (o["dims"] or [])]
+    _, len_unit = _quantity(all_dims, "length", metric, units)
+    _, area_unit = _quantity([o["area"] for o in objs], "area", metric, units)
+    _, vol_unit = _quantity([o["volume"] for o in objs], "volume", metric, units)
+    rows = []
+    for o in objs:
+        dims, _ = _quantity(o["dims"], "length", metric, units) if o["dims"] else ([], len_unit)
+        # every row in the table's units (one unit per column)
+        if metric and o["dims"]:
+            f = dict(_LENGTH_UNITS)[len_unit]
+            dims = [_sig(d / f) for d in o["dims"]]
+        area = vol = ""
+        if o["area"] is not None:
+            area = _sig(o["area"] / dict(_AREA_UNITS)[area_unit]) if metric else _sig(o["area"])
+        if o["volume"] is not None:
+            vol = _sig(o["volume"] / dict(_VOLUME_UNITS)[vol_unit]) if metric else _sig(o["volume"])
+        elif o["volume_problem"]:
+            vol = "not closed"
+        unc = ""
+        if metric and o["dims_unc"] and all(_is_number(u) for u in o["dims_unc"]):
+            f = dict(_LENGTH_UNITS)[len_unit]
+            unc = f"± {_sig(max(o['dims_unc']) / f, 1)}"
+        title = f" title='{_esc(o['note'])}'" if o["note"] else ""
+        rows.append(
+            f"<tr><td{title}>{_esc(o['name'])}</td><td class='num'>{_esc(' × '.join(dims))}</td>"
+            f"<td class='num unc'>{_esc(unc)}</td><td class='num'>{_esc(area)}</td>"
+            f"<td class='num'>{_esc(vol)}</td></tr>"
+        )
+    head = (
+        f"<tr><th>object</th><th class='num'>dimensions ({_esc(len_unit)})</th><th></th>"
+        f"<th class='num'>area ({_esc(area_unit)})</th>"
+        f"<th class='num'>volume ({_esc(vol_unit)})</th></tr>"
+    )
+    return f"<table class='objects'>{head}{''.join(rows)}</table>"
+
+
+def headline(content: RunContent, model=None) -> list[tuple[str, str]]:
+    """The run's headline figures in words and units: ``[(label, html)]``.
+
+    From the DESIGN's metric names (``sfm.registered_views``, ``dense.points``,
+    ``heldout.psnr_db`` ...), ``measurements.json`` (units and scale source) and the manifest
+    (time, tasks); a figure the run does not have is left out."""
+    m, man = content.metrics, content.manifest
+    doc = content.tables.get("measurements") if isinstance(content.tables, dict) else None
+    doc = doc if isinstance(doc, dict) else {}
+
+    def num(key):
+        v = m.get(key)
+        return float(v) if _is_number(v) and math.isfinite(float(v)) else None
+
+    rows: list[tuple[str, str]] = []
+    reg, total = num("sfm.registered_views"), num("sfm.total_views")
+    if reg is not None:
+        text = f"<b>{_count(reg)}</b>" + (f" of {_count(total)}" if total is not None else "")
+        text += " registered"
+        heldout = {k.split(".")[1] for k in m if k.startswith("heldout.") and k.count(".") == 2}
+        if heldout:
+            text += f", {len(heldout)} held out"
+        rows.append(("Views", text))
+    pts = []
+    if num("sfm.points") is not None:
+        pts.append(f"<b>{_count(num('sfm.points'))}</b> sparse (SfM)")
+    if num("dense.points") is not None:
+        pts.append(f"<b>{_count(num('dense.points'))}</b> dense")
+    if pts:
+        rows.append(("Points", ", ".join(pts)))
+    faces = num("mesh.faces")
+    if faces is None and isinstance(doc.get("mesh"), dict) and _is_number(doc["mesh"].get("faces")):
+        faces = float(doc["mesh"]["faces"])
+    if faces is None and model is not None and model.faces_total:
+        faces = float(model.faces_total)
+    if faces is not None:
+        text = f"<b>{_count(faces)}</b> faces"
+        if num("mesh.vertices") is not None:
+            text += f", {_count(num('mesh.vertices'))} vertices"
+        if num("mesh.area_m2") is not None:
+            vals, unit = _quantity([num("mesh.area_m2")], "area", True, "m")
+            text += f", surface {vals[0]}\u00a0{unit}"
+        rows.append(("Mesh", text))
+    if num("texture.atlas_width") is not None and num("texture.atlas_height") is not None:
+        text = (
+            f"atlas {_count(num('texture.atlas_width'))} × {_count(num('texture.atlas_height'))} px"
+        )
+        if num("texture.views_chosen") is not None:
+            text += f" from {_count(num('texture.views_chosen'))} views"
+        if num("texture.faces_unseen_share") is not None:
+            text += f", {100 * num('texture.faces_unseen_share'):.1f}\u00a0% of faces unseen"
+        rows.append(("Texture", text))
+    psnr = num("heldout.psnr_db")
+    if psnr is not None:
+        text = f"PSNR <b>{psnr:.2f}\u00a0dB</b>"
+        if num("heldout.ssim") is not None:
+            text += f", SSIM {num('heldout.ssim'):.3f}"
+        if num("heldout.coverage") is not None:
+            text += f", {100 * num('heldout.coverage'):.0f}\u00a0% of pixels covered"
+        rows.append(("Held-out views", text))
+    units = doc.get("units")
+    if units:
+        scale = doc.get("scale") if isinstance(doc.get("scale"), dict) else {}
+        metric = units == "m" or doc.get("metric") is True
+        text = "<b>metres</b>" if units == "m" else f"<b>{_esc(units)}</b>"
+        source = scale.get("source") if scale else doc.get("scale_source")
+        if source:
+            text += f", from the {_esc(source)}" if metric else f" ({_esc(source)})"
+        rel = scale.get("rel_uncertainty") if scale else None
+        if metric and _is_number(rel) and math.isfinite(rel) and rel > 0:
+            text += f", ±\u00a0{100 * rel:.2g}\u00a0%"
+        if not metric and doc.get("how_to_fix"):
+            text += f" <span class='muted'>({_esc(doc['how_to_fix'])})</span>"
+        rows.append(("Scale", text))
+    if "seconds" in man:
+        tasks = man.get("tasks") or []
+        n_computed = sum(t.get("status") == "computed" for t in tasks)
+        n_cached = sum(t.get("status") == "cached" for t in tasks)
+        text = f"<b>{_duration(man['seconds'])}</b>"
+        if tasks:
+            text += f", {len(tasks)} tasks ({n_computed} computed, {n_cached} cached)"
+        rows.append(("Time", text))
+    return rows
+
+
+def _headline_html(content: RunContent, model) -> str:
+    rows = headline(content, model)
+    doc = content.tables.get("measurements")
+    objects = _objects_table(doc) if isinstance(doc, dict) else ""
+    if not rows and not objects:
+        return ""
+    dl = "".join(f"<dt>{_esc(k)}</dt><dd>{v}</dd>" for k, v in rows)
+    more = ""
+    if objects:
+        more = f"<h3>Measured objects</h3>{objects}"
+    return f"<div id='headline' class='headline'><dl>{dl}</dl>{more}</div>"
+
+
+def _viewer_html(model) -> str:
+    note = _esc(model.describe())
+    return (
+        "<div class='viewer-box'><div id='viewer' class='viewer'>"
+        "<canvas id='viewer-canvas' aria-label='3D view of the model'></canvas>"
+        "<div id='viewer-status' class='viewer-status'>Loading the model…</div>"
+        "<button type='button' class='viewer-reset' data-viewer-reset>Reset view</button>"
+        "</div>"
+        f"<p class='viewer-note'>{note} Drag to turn, wheel to zoom, right-drag or shift-drag "
+        "to pan, double-click to reset.</p>"
+        f"<script src='{FILES_DIR}/{_esc(viewer_pkg.MODEL_JS)}'></script>"
+        f"<script src='{FILES_DIR}/{_esc(viewer_pkg.VIEWER_JS)}'></script></div>"
+    )
+
+
+MAIN_PICTURES = 4
+
+
+def main_pictures(content: RunContent, model=None) -> list[Picture]:
+    """The pictures of the first screen: the first picture of each stage, from the last stage
+    that exported pictures backwards, at most :data:`MAIN_PICTURES`; data previews and the
+    files of the model the viewer shows (a texture atlas beside its mesh) left out."""
+    model_dir = None
+    if model is not None and Path(model.source.rel).parent != Path("."):
+        model_dir = Path(model.source.rel).parent
+    out = []
+    for _stage, pics in reversed(list(content.pictures.items())):
+        shown = [
+            p for p in pics if not p.note and (model_dir is None or Path(p.rel).parent != model_dir)
+        ]
+        if shown:
+            out.append(shown[0])
+        if len(out) == MAIN_PICTURES:
+            break
+    return out
+
+
+def _strip_html(pics: list[Picture]) -> str:
+    if not pics:
+        return ""
+    parts = ["<div class='strip'>"]
+    for p in pics:
+        dims = f" width='{p.size[0]}' height='{p.size[1]}'" if p.size else ""
+        parts.append(
+            f"<figure><a href='{_url(p.link or p.rel)}'><img src='{_url(p.rel)}' "
+            f"alt='{_esc(p.name)}'{dims}></a><figcaption>{_esc(p.link or p.rel)}</figcaption>"
+            "</figure>"
+        )
+    parts.append("</div>")
+    return "".join(parts)
+
+
+def _fold(anchor: str, heading: str, markup: str, note: str = "", open_: bool = False) -> str:
+    """A section whose content is folded under its heading (``<details>``)."""
+    extra = f" <span class='muted'>{_esc(note)}</span>" if note else ""
+    return (
+        f"<section id='{anchor}'><details{' open' if open_ else ''}><summary><h2>{_esc(heading)}"
+        f"{extra}</h2></summary>{markup}</details></section>"
+    )
+
+
+# ------------------------------------------------------------------------------------------
+# The run report
+# ------------------------------------------------------------------------------------------
+
+
+def render_run(content: RunContent, sweep_html: str = "", model=None) -> str:
+    """The HTML of a run's report (pictures referenced relative to the run folder).
+
+    First screen: the title line, the failure paragraph of a failed run, the model in the 3D
+    viewer (``model``: :class:`pipeline.viewer.ViewerModel`, whose ``report_files/model.js``
+    and ``viewer.js`` are written beside the page) beside the headline figures, and the main
+    pictures.  Below: the sweep, every picture by stage, then folded: the metrics, each
+    exported JSON document, the exported files, the tasks, the configuration and the run's
+    facts."""
     man = content.manifest
     tasks = man.get("tasks") or []
     config = man.get("config") or {}
@@ -521,6 +892,7 @@ def render_run(content: RunContent, sweep_html: str = "") -> str:
     name = content.run_dir.name
     title = f"Run report: {content.run_dir.parent.name + '/' if in_sweep else ''}{name}"
     status = "failed" if failed else "finished"
+    written = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     facts = [
         ["status", _badge(status)],
         ["run folder", str(content.run_dir)],
@@ -532,45 +904,96 @@ def render_run(content: RunContent, sweep_html: str = "") -> str:
             + (f", {n_waited} computed by another run meanwhile)" if n_waited else ")"),
         ],
         ["cache", (config.get("cache") or {}).get("root", "")],
-        ["report written", time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())],
+        ["report written", written],
     ]
-    sections: list[tuple[str, str, str]] = []  # (anchor, heading, html)
+    top: list[str] = []
+    sub = [_badge(status)[1]]
+    if config.get("experiment"):
+        sub.append(f"experiment <b>{_esc(config['experiment'])}</b>")
+    sub.append(f"<code>{_esc(content.run_dir)}</code>")
+    sub.append(_esc(written))
+    top.append(f"<header><h1>{_esc(title)}</h1><p class='sub'>{' · '.join(sub)}</p></header>")
+    sections: list[tuple[str, str, str]] = []  # (anchor, heading, html) of the nav
     if failed:
         err = f"<div class='error'>{_esc(man['error'])}</div>"
         if (content.run_dir / "error.log").exists():
             err += "<p>The traceback is in <a href='error.log'>error.log</a>.</p>"
-        sections.append(("failure", "The run failed", err))
+        top.append(f"<section id='failure'><h2>The run failed</h2>{err}</section>")
+    figures = _headline_html(content, model)
+    if model is not None or figures:
+        cls = "hero" if model is not None and figures else "hero single"
+        top.append(
+            f"<section id='result' class='{cls}'>"
+            + (_viewer_html(model) if model is not None else "")
+            + figures
+            + "</section>"
+        )
+    strip = _strip_html(main_pictures(content, model))
+    if strip:
+        top.append(strip)
     if sweep_html:
-        sections.append(("sweep", "Sweep", sweep_html))
-    if content.metrics:
-        sections.append(("metrics", "Metrics", _metrics_html(content.metrics)))
+        sections.append(
+            ("sweep", "Sweep", f"<section id='sweep'><h2>Sweep</h2>{sweep_html}</section>")
+        )
     if content.pictures:
         parts = []
         for stage, pics in content.pictures.items():
             parts.append(f"<h3>{_esc(stage)}</h3><div class='cards'>")
             parts += [_figure(p) for p in pics]
             parts.append("</div>")
-        sections.append(("pictures", "Pictures", "".join(parts)))
-    for name, data in content.tables.items():
-        title = name.replace("_", " ").capitalize()
-        sections.append((name, title, _json_tables_html(data)))
+        n = sum(len(p) for p in content.pictures.values())
+        sections.append(
+            (
+                "pictures",
+                "Pictures",
+                _fold("pictures", "Pictures", "".join(parts), f"{n} by stage", open_=True),
+            )  # fmt: skip
+        )
+    if content.metrics:
+        sections.append(
+            (
+                "metrics",
+                "Metrics",
+                _fold(
+                    "metrics",
+                    "Metrics",
+                    _metrics_html(content.metrics),
+                    f"{len(content.metrics)} values",
+                ),
+            )  # fmt: skip
+        )
+    for tname, data in content.tables.items():
+        heading = tname.replace("_", " ").capitalize()
+        rel = dict((f.name, f.rel) for f in content.files).get(tname, "")
+        sections.append((tname, heading, _fold(tname, heading, _json_tables_html(data), rel)))
     if content.files:
         rows = []
         for f in content.files:
             link = ("html", f"<a href='{_url(f.rel)}'>{_esc(f.rel)}</a>")
             size = "missing" if f.missing else _file_size(f.bytes)
             rows.append([f.name, _stage_of(man, f.name), link if not f.missing else f.rel, size])
+        table = _table(["export", "stage", "path", "size"], rows)
         sections.append(
-            ("files", "Exported files", _table(["export", "stage", "path", "size"], rows))
+            (
+                "files",
+                "Exported files",
+                _fold("files", "Exported files", table, f"{len(content.files)}"),
+            )  # fmt: skip
         )
     if tasks:
-        sections.append(("tasks", "Tasks", _tasks_html(tasks)))
-    sections.append(("config", "Configuration", _config_html(config)))
+        sections.append(
+            ("tasks", "Tasks", _fold("tasks", "Tasks", _tasks_html(tasks), f"{len(tasks)}"))
+        )
+    facts_html = _facts([f for f in facts if f[1] not in ("", None)])
+    sections.append(
+        (
+            "config",
+            "Configuration",
+            _fold("config", "Configuration", facts_html + _config_html(config)),
+        )  # fmt: skip
+    )
     nav = " ".join(f"<a href='#{a}'>{_esc(h)}</a>" for a, h, _ in sections)
-    body = [f"<h1>{_esc(title)}</h1>", _facts([f for f in facts if f[1] not in ("", None)])]
-    body.append(f"<nav>{nav}</nav>")
-    for anchor, heading, markup in sections:
-        body.append(f"<section id='{anchor}'><h2>{_esc(heading)}</h2>{markup}</section>")
+    body = [*top, f"<nav>{nav}</nav>", *[markup for _, _, markup in sections]]
     return _page(title, body)
 
 
@@ -617,8 +1040,13 @@ def write_report(run_dir: Path, manifest: dict | None = None) -> Path:
         for fname, data in figures:
             _write_bytes(run_dir / FILES_DIR / f"sweep_{fname}", data)
         sweep_html = _sweep_section(sweep, figures, run_dir)
+    model = None
+    try:
+        model = viewer_pkg.write_viewer(run_dir, FILES_DIR, content.manifest.get("exports") or {})
+    except Exception as exc:  # the page stands without its viewer
+        log.warning("report: no 3D viewer (%s: %s)", type(exc).__name__, exc)
     path = run_dir / REPORT
-    _write_text(path, render_run(content, sweep_html))
+    _write_text(path, render_run(content, sweep_html, model))
     if sweep is not None:  # after the run's page, which the sweep's page links to
         _write_sweep_page(sweep, figures)
     return path

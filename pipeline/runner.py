@@ -5,6 +5,13 @@ identical sub-graphs collapse into one task.  Results travel through the store, 
 Dask's memory: a task returns a small record, and its successors read what they need from
 the store.  That way the same graph runs on threads, processes or a ``dask.distributed``
 cluster whose workers share the cache root.
+
+Progress: when stderr or stdout is a terminal, a live line (tqdm) shows the tasks done of the
+total, the task running now (with its latest progress message) and an estimate of the time
+left; the engine's per-task log lines (``computing``, ``cache hit``, ``done``, ``[k/n tasks]``,
+progress messages) then go only to the log file, every other log line is printed above the
+live line.  When neither is a terminal (a pipe, a file, CI) the log lines are as they always
+were and there is no live line.
 """
 
 from __future__ import annotations
@@ -13,6 +20,8 @@ import importlib
 import inspect
 import logging
 import os
+import shutil
+import sys
 import threading
 import time
 import traceback
@@ -125,16 +134,171 @@ def _import_task_package(fn) -> None:
         importlib.import_module(module.partition(".")[0])
 
 
+# Marks the engine's per-task log records: in a terminal the live line shows them instead.
+_TASK_EVENT = {"task_event": True}
+
+
 def _progress_fn(label: str):
     last = [0.0]
 
     def progress(message: str) -> None:
+        bar = _live
+        if bar is not None:
+            bar.note(label, message)
         now = time.monotonic()
         if now - last[0] >= 1.0:
             last[0] = now
-            log.info("  %s: %s", label, message)
+            log.info("  %s: %s", label, message, extra=_TASK_EVENT)
 
     return progress
+
+
+# ------------------------------------------------------------------------------------------
+# The live progress line in a terminal
+# ------------------------------------------------------------------------------------------
+
+
+def _terminal() -> object | None:
+    """The stream the live line goes to: stderr, else stdout, when it is a terminal; or None."""
+    for stream in (sys.stderr, sys.stdout):
+        try:
+            if stream is not None and stream.isatty():
+                return stream
+        except (AttributeError, ValueError):  # replaced or closed streams
+            continue
+    return None
+
+
+class _AboveTheLine(logging.Handler):
+    """Writes what a console handler would, above the live line (``tqdm.write``), and leaves
+    out the engine's per-task records, which the live line shows."""
+
+    def __init__(self, inner: logging.StreamHandler):
+        super().__init__(inner.level)
+        self.inner = inner
+        self.setFormatter(inner.formatter)
+        for f in inner.filters:
+            self.addFilter(f)
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if getattr(record, "task_event", False):
+            return
+        try:
+            from tqdm import tqdm
+
+            tqdm.write(self.format(record), file=self.inner.stream)
+        except Exception:
+            self.handleError(record)
+
+
+class LiveLine:
+    """``k/n tasks``, the running task and the time left, on one line of a terminal (tqdm).
+
+    ``start(label)`` / ``end(label, status)`` come from the scheduler's callbacks,
+    ``note(label, message)`` from a task's progress function (any thread).  While it is open,
+    the root logger's console handlers on a terminal are replaced by :class:`_AboveTheLine`.
+    """
+
+    FORMAT = (
+        "{percentage:3.0f}% {bar:20} {n_fmt}/{total_fmt} tasks · {elapsed} elapsed, "
+        "ETA {remaining}{postfix}"
+    )
+
+    def __init__(self, total: int, stream):
+        from tqdm import tqdm
+
+        self.stream = stream
+        self.lock = threading.Lock()
+        self.running: dict[str, str] = {}  # label -> latest progress message, oldest first
+        self.counts = {"computed": 0, "cached": 0}
+        self.swapped: list[tuple[logging.Handler, logging.Handler]] = []
+        root = logging.getLogger()
+        for h in list(root.handlers):
+            if type(h) is logging.StreamHandler and getattr(h, "stream", None) is not None:
+                try:
+                    tty = h.stream.isatty()
+                except (AttributeError, ValueError):
+                    tty = False
+                if tty:
+                    new = _AboveTheLine(h)
+                    root.removeHandler(h)
+                    root.addHandler(new)
+                    self.swapped.append((h, new))
+        self.bar = tqdm(
+            total=total,
+            file=stream,
+            bar_format=self.FORMAT,
+            dynamic_ncols=True,
+            leave=False,
+            smoothing=0.05,
+            mininterval=0.2,
+        )
+
+    def _postfix(self) -> None:
+        with self.lock:
+            running = list(self.running.items())
+        if not running:
+            text = ""
+        else:
+            label, message = running[0]
+            text = f"running {label}" + (f": {message}" if message else "")
+            if len(running) > 1:
+                text += f" (+{len(running) - 1} more)"
+        room = shutil.get_terminal_size((100, 24)).columns - 80
+        if len(text) > room:
+            text = text[: max(0, room - 1)] + "…" if room > 10 else ""
+        self.bar.set_postfix_str(text, refresh=False)
+
+    def start(self, label: str) -> None:
+        with self.lock:
+            self.running.setdefault(label, "")
+        self._postfix()
+        self.bar.refresh()
+
+    def note(self, label: str, message: str) -> None:
+        with self.lock:
+            if label not in self.running:
+                return
+            self.running[label] = str(message)
+        self._postfix()
+        self.bar.update(0)  # redraws at most every mininterval
+
+    def end(self, label: str, status: str | None) -> None:
+        with self.lock:
+            self.running.pop(label, None)
+            if status in self.counts:
+                self.counts[status] += 1
+        self._postfix()
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
+        root = logging.getLogger()
+        for old, new in self.swapped:
+            root.removeHandler(new)
+            root.addHandler(old)
+        self.swapped = []
+
+
+_live: LiveLine | None = None  # the open live line of this process, for progress functions
+
+
+def _open_live_line(total: int) -> LiveLine | None:
+    """A live line for ``total`` tasks when the output is a terminal, else None."""
+    global _live
+    stream = _terminal()
+    if stream is None or _live is not None:  # none, or one already open (nested run_graph)
+        return None
+    _live = LiveLine(total, stream)
+    return _live
+
+
+def _close_live_line(line: LiveLine | None) -> None:
+    global _live
+    if line is not None:
+        line.close()
+        if _live is line:
+            _live = None
 
 
 def execute(spec: TaskSpec, *upstream_records) -> dict:
@@ -163,7 +327,7 @@ def _execute(spec: TaskSpec) -> dict:
     except CacheNotVisible as exc:
         raise TaskFailed(spec.label, spec.key, spec.describes, str(exc), True, "") from None
     if store.exists(spec.key):
-        log.info("cache hit %s", spec.key)
+        log.info("cache hit %s", spec.key, extra=_TASK_EVENT)
         return {"key": spec.key, "status": "cached", "seconds": 0.0}
     try:
         lease, waited = acquire_or_wait(
@@ -189,7 +353,7 @@ def _execute(spec: TaskSpec) -> dict:
 
 
 def _compute(spec: TaskSpec, store: Store) -> dict:
-    log.info("computing %s", spec.key)
+    log.info("computing %s", spec.key, extra=_TASK_EVENT)
     _import_task_package(spec.fn)
     apply_task_environment(spec.library_threads)
     t0 = time.perf_counter()
@@ -241,7 +405,7 @@ def _compute(spec: TaskSpec, store: Store) -> dict:
     if not published:
         log.info("%s was published by another run meanwhile; using that copy", spec.label)
         return {"key": spec.key, "status": "cached", "seconds": 0.0}
-    log.info("done %s in %.2f s", spec.label, seconds)
+    log.info("done %s in %.2f s", spec.label, seconds, extra=_TASK_EVENT)
     return {"key": spec.key, "status": "computed", "seconds": seconds}
 
 
@@ -324,18 +488,36 @@ def run_graph(
     if not keys:
         return {}
     kind = cluster.get("kind", "threads")
+    if kind not in ("threads", "processes", "sync", "distributed"):
+        raise ValueError(f"cluster.kind={kind!r}: expected threads, processes, sync or distributed")
     records: dict[str, dict] = {}
-    if kind in ("threads", "processes", "sync"):
+    line = _open_live_line(total)
+    try:
+        if kind == "distributed":
+            return _run_distributed(dsk, keys, cluster, line)
         from dask.callbacks import Callback
 
         done = [0]
 
         class _Progress(Callback):
+            def _pretask(self, key, dsk_, state):
+                if line is not None and key in g.nodes:
+                    line.start(g.nodes[key].label)
+
             def _posttask(self, key, result, dsk_, state, worker_id):
                 done[0] += 1
                 status = (result or {}).get("status")
+                if line is not None:
+                    line.end(g.nodes[key].label, status)
                 if status in ("computed", "waited", "failed"):
-                    log.info("[%d/%d tasks] %s %s", done[0], total, g.nodes[key].label, status)
+                    log.info(
+                        "[%d/%d tasks] %s %s",
+                        done[0],
+                        total,
+                        g.nodes[key].label,
+                        status,
+                        extra=_TASK_EVENT,
+                    )
 
         workers = cluster.get("workers")
         with _Progress():
@@ -352,14 +534,14 @@ def run_graph(
 
                 results = dask.local.get_sync(dsk, keys)
         records = dict(zip(keys, results))
-    elif kind == "distributed":
-        records = _run_distributed(dsk, keys, cluster)
-    else:
-        raise ValueError(f"cluster.kind={kind!r}: expected threads, processes, sync or distributed")
+    finally:
+        _close_live_line(line)
     return records
 
 
-def _run_distributed(dsk: dict, keys: list, cluster: dict) -> dict[str, dict]:
+def _run_distributed(
+    dsk: dict, keys: list, cluster: dict, line: LiveLine | None = None
+) -> dict[str, dict]:
     from distributed import Client, LocalCluster, as_completed
 
     address = cluster.get("address")
@@ -379,7 +561,10 @@ def _run_distributed(dsk: dict, keys: list, cluster: dict) -> dict[str, dict]:
         by_future = dict(zip(futures, keys))
         records = {}
         for fut in as_completed(futures):
-            records[by_future[fut]] = fut.result()  # re-raises TaskFailed
+            key = by_future[fut]
+            records[key] = fut.result()  # re-raises TaskFailed
+            if line is not None:  # the workers run the tasks: only ends are seen here
+                line.end(dsk[key][1].label, (records[key] or {}).get("status"))
         return records
     finally:
         client.close()

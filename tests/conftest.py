@@ -132,6 +132,9 @@ def browser():
     for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"):
         opts.add_argument(arg)
     opts.add_argument("--window-size=1400,1000")
+    # WebGL of the report's 3D viewer on the CPU (SwiftShader): asked for by name, as the
+    # automatic software fallback is deprecated in Chromium
+    opts.add_argument("--enable-unsafe-swiftshader")
     opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     # The system chromedriver: selenium-manager never downloads anything.
     driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)

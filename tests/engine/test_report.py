@@ -3,6 +3,8 @@ the sparse-points picture of the sfm stage, and the pages in headless Chromium."
 
 from __future__ import annotations
 
+import base64
+import io
 import json
 import logging
 import re
@@ -142,11 +144,13 @@ def test_report_of_a_fake_run_folder(tmp_path):
     path = report.write_report(run_dir)
     assert path == run_dir.resolve() / "report.html"
     page = parse(path)
+    # the result first (headline figures: the fake run has no model for the viewer), then the
+    # pictures, then the folded tables
     assert page.sections == [
-        "metrics", "pictures", "measurements", "files", "tasks", "config"
+        "result", "pictures", "metrics", "measurements", "files", "tasks", "config"
     ]  # fmt: skip
     imgs = resolved_images(path)
-    rel = sorted(p.relative_to(run_dir.resolve()).as_posix() for p in imgs)
+    rel = sorted({p.relative_to(run_dir.resolve()).as_posix() for p in imgs})
     preview = "report_files/data/depth__v0_depth_mm.png"
     assert rel == ["depth/v0_depth.png", preview, "views/a.png", "views/sub/b.png"]
     # the 16-bit picture is data: the page shows a colour preview and links the original
@@ -159,12 +163,21 @@ def test_report_of_a_fake_run_folder(tmp_path):
     assert (rgb[:, :8] == 0).all()  # no value: black
     assert rgb[0, 8, 2] > rgb[0, 8, 0] and rgb[0, -1, 0] > rgb[0, -1, 2]  # blue to red
     text = path.read_text()
+    # the first screen's strip: the first picture of each stage, the last stage first, no
+    # data preview
+    strip = text[text.index("<div class='strip'>") : text.index("<nav>")]
+    assert strip.index("views/a.png") < strip.index("depth/v0_depth.png")
+    assert "views/sub/b.png" not in strip and "report_files/data" not in strip
     # pictures grouped by the stage that exported them, in export order
+    pictures = text[text.index("<section id='pictures'>") :]
     assert (
-        text.index("<h3>densify</h3>")
-        < text.index("depth/v0_depth.png")
-        < text.index("<h3>views</h3>")
+        pictures.index("<h3>densify</h3>")
+        < pictures.index("depth/v0_depth.png")
+        < pictures.index("<h3>views</h3>")
     )
+    # every table below the pictures is folded
+    for anchor in ("metrics", "measurements", "files", "tasks", "config"):
+        assert f"<section id='{anchor}'><details><summary>" in text, anchor
     # metrics grouped by prefix, 4 significant digits
     assert "<h3>dense</h3>" in text and "<h3>sfm</h3>" in text and "0.9123" in text
     assert "0.9123456" not in text
@@ -218,6 +231,229 @@ def test_metric_groups_split_long_groups_by_second_part():
     assert len(groups["dense.mvs_only"]) == 6 and len(groups["dense"]) == 22
     assert "dense.box.fscore" in groups["dense"]  # 2 names: stays in its parent group
     assert report.metric_groups(["a.b", "a.c.d"]) == {"a": ["a.b", "a.c.d"]}
+
+
+# ------------------------------------------------------------------------------------------
+# The first screen: headline figures in words and units, the model for the 3D viewer
+# ------------------------------------------------------------------------------------------
+
+HEADLINE_METRICS = {
+    "sfm.registered_views": 23,
+    "sfm.total_views": 24,
+    "sfm.points": 10608,
+    "dense.points": 625277,
+    "mesh.faces": 149985,
+    "mesh.vertices": 77989,
+    "mesh.area_m2": 2.044,
+    "heldout.psnr_db": 28.9357,
+    "heldout.ssim": 0.94544,
+    "heldout.coverage": 0.3934,
+    "heldout.view_003.psnr_db": 28.3,
+    "heldout.view_009.psnr_db": 29.1,
+}
+MEASUREMENTS = {
+    "units": "m",
+    "metric": True,
+    "scale": {"source": "marker (ArUco, 6 views)", "rel_uncertainty": 0.0012},
+    "objects": [
+        {
+            "name": "object_0",
+            "gt_name": "box",
+            "dimensions": {"length": 0.299961, "width": 0.200069, "height": 0.150009},
+            "uncertainty": {"length": 0.00066, "width": 0.00066, "height": 0.00066},
+            "area": 0.272518,
+            "volume": 0.00901223,
+        },
+        {"name": "sphere", "dims_m": [0.16, 0.16, 0.16], "area_m2": 0.0806, "volume_m3": 0.00212},
+    ],
+}
+
+
+def test_headline_figures_in_words_and_units(tmp_path):
+    run_dir = fake_run(tmp_path)
+    (run_dir / "metrics.json").write_text(json.dumps(HEADLINE_METRICS))
+    (run_dir / "measurements.json").write_text(json.dumps(MEASUREMENTS))
+    content = report.read_run(run_dir)
+    rows = {k: re.sub("<[^>]+>", "", v).replace("\u00a0", " ") for k, v in report.headline(content)}
+    assert rows["Views"] == "23 of 24 registered, 2 held out"
+    assert rows["Points"] == "10,608 sparse (SfM), 625,277 dense"
+    assert rows["Mesh"] == "149,985 faces, 77,989 vertices, surface 2.04 m²"
+    assert rows["Held-out views"] == "PSNR 28.94 dB, SSIM 0.945, 39 % of pixels covered"
+    assert rows["Scale"] == "metres, from the marker (ArUco, 6 views), ± 0.12 %"
+    assert rows["Time"] == "4.2 s, 3 tasks (2 computed, 1 cached)"
+    # the objects: one unit per column, chosen for the sizes (cm, cm², litres)
+    table = report._objects_table(MEASUREMENTS)
+    cells = [re.sub("<[^>]+>", "", c) for c in re.findall(r"<t[hd][^>]*>.*?</t[hd]>", table)]
+    assert cells[:5] == ["object", "dimensions (cm)", "", "area (cm²)", "volume (L)"]
+    assert cells[5:10] == ["box", "30.0 × 20.0 × 15.0", "± 0.07", "2,725", "9.01"]
+    assert cells[10:15] == ["sphere", "16.0 × 16.0 × 16.0", "", "806", "2.12"]
+    # arbitrary units: the numbers as they are, the unit named
+    doc = {"units": "arbitrary units", "objects": [{"name": "a", "dims": [1.5, 2.0, 0.25]}]}
+    cells = re.findall(r"<t[hd][^>]*>([^<]*)</t[hd]>", report._objects_table(doc))
+    assert cells[1] == "dimensions (arbitrary units)" and cells[6] == "1.50 × 2.00 × 0.250"
+    # the first screen of the page: the figures before every table
+    text = report.write_report(run_dir).read_text()
+    assert text.index("id='headline'") < text.index("<section id='metrics'>")
+    assert "23</b> of 24 registered" in text and "30.0 × 20.0 × 15.0" in text
+
+
+def test_headline_leaves_out_what_a_run_lacks(tmp_path):
+    run_dir = tmp_path / "r"
+    run_dir.mkdir()
+    (run_dir / "metrics.json").write_text(json.dumps({"sfm.registered_views": 5}))
+    man = {"tasks": [], "exports": {"metrics": "metrics.json"}, "config": {}}
+    rows = dict(report.headline(report.read_run(run_dir, man)))
+    assert list(rows) == ["Views"] and "5</b> registered" in rows["Views"]
+    # no scale: the units say so, and what to set
+    doc = {"units": "arbitrary units", "metric": False, "how_to_fix": "print a marker",
+           "scale": {"source": None, "rel_uncertainty": 0.0}}  # fmt: skip
+    (run_dir / "measurements.json").write_text(json.dumps(doc))
+    man["exports"]["measurements"] = "measurements.json"
+    rows = dict(report.headline(report.read_run(run_dir, man)))
+    assert rows["Scale"] == "<b>arbitrary units</b> <span class='muted'>(print a marker)</span>"
+
+
+def _grid(n: int):
+    """A flat n x n grid of squares over [0, 1]^2 at z = 0: (vertices, faces)."""
+    y, x = np.mgrid[0 : n + 1, 0 : n + 1] / n
+    V = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
+    i = (np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]).ravel()
+    F = np.r_[np.c_[i, i + 1, i + n + 2], np.c_[i, i + n + 2, i + n + 1]]
+    return V, F
+
+
+def write_textured_glb(path: Path, V, F, uv, image) -> None:
+    """A textured mesh as the texture stage exports it (trimesh, uv in the OBJ convention)."""
+    import trimesh
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(image))
+    visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
+    trimesh.Trimesh(V, F, visual=visual, process=False).export(str(path), file_type="glb")
+
+
+def write_ply_mesh(path: Path, V, F=None, colors=None) -> None:
+    from plyfile import PlyData, PlyElement
+
+    fields = [("x", "f4"), ("y", "f4"), ("z", "f4")]
+    if colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vert = np.empty(len(V), fields)
+    vert["x"], vert["y"], vert["z"] = V.T
+    if colors is not None:
+        vert["red"], vert["green"], vert["blue"] = np.asarray(colors).T
+    elements = [PlyElement.describe(vert, "vertex")]
+    if F is not None:
+        face = np.empty(len(F), [("vertex_indices", "i4", (3,))])
+        face["vertex_indices"] = F
+        elements.append(PlyElement.describe(face, "face"))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    PlyData(elements).write(str(path))
+
+
+def test_find_model_prefers_the_texture_then_colours_then_a_plain_mesh_then_points(tmp_path):
+    from pipeline.viewer import find_model
+
+    V, F = _grid(4)
+    rgb = np.full((len(V), 3), 90, np.uint8)
+    rgb[::2] = 200
+    write_ply_mesh(tmp_path / "dense.ply", V)  # points only
+    write_ply_mesh(tmp_path / "mesh.ply", V, F, np.full((len(V), 3), 180))
+    write_ply_mesh(tmp_path / "textured" / "mesh.ply", V, F, rgb)
+    write_ply_mesh(tmp_path / "ground_truth" / "scene.ply", V, F, rgb)  # never the result
+    write_textured_glb(
+        tmp_path / "textured" / "mesh.glb", V, F, V[:, :2], np.zeros((4, 4, 3), np.uint8)
+    )
+    exports = {
+        "ground_truth_mesh": "ground_truth/scene.ply",
+        "dense": "dense.ply",
+        "mesh": "mesh.ply",
+        "textured_ply": "textured/mesh.ply",
+        "textured_glb": "textured/mesh.glb",
+    }
+    order = []
+    while exports:
+        src = find_model(tmp_path, exports)
+        order.append(None if src is None else (src.rel, src.kind))
+        if src is None:
+            break
+        exports.pop(src.name)
+    assert order == [
+        ("textured/mesh.glb", "textured"),
+        ("textured/mesh.ply", "mesh"),  # red / green / blue
+        ("mesh.ply", "mesh"),
+        ("dense.ply", "points"),
+        None,  # the ground truth is left
+    ]
+
+
+def test_viewer_model_caps_faces_and_keeps_texture_coordinates(tmp_path, monkeypatch):
+    """A flat grid whose texture coordinates are its x, y: after the viewer's decimation every
+    vertex must still carry its own x, y as coordinates (image rows downwards)."""
+    from pipeline import viewer
+
+    V, F = _grid(60)  # 7200 faces
+    image = np.zeros((64, 64, 3), np.uint8)
+    write_textured_glb(tmp_path / "m.glb", V, F, V[:, :2].copy(), image)
+    monkeypatch.setattr(viewer, "MAX_FACES", 1000)
+    src = viewer.ModelSource("textured_glb", "m.glb", tmp_path / "m.glb", "textured")
+    model = viewer.viewer_model(src)
+    assert model.mode == "texture" and model.faces_total == 7200
+    assert 900 <= model.faces_shown <= 1000
+    assert f"{model.faces_shown:,} of 7,200 faces (decimated for the viewer only" in (
+        model.describe()
+    )
+    d = model.data
+    q = np.frombuffer(base64.b64decode(d["positions"]), "<u2").reshape(-1, 3)
+    pos = d["box_min"] + q / 65535 * (np.array(d["box_max"]) - d["box_min"])
+    uv = np.frombuffer(base64.b64decode(d["uvs"]), "<u2").reshape(-1, 2) / 65535
+    idx = np.frombuffer(base64.b64decode(d["indices"]), "<u4").reshape(-1, 3)
+    assert idx.max() < len(pos) and len(idx) == model.faces_shown
+    np.testing.assert_allclose(uv[:, 0], pos[:, 0], atol=2e-3)
+    np.testing.assert_allclose(uv[:, 1], 1 - pos[:, 1], atol=2e-3)  # v runs down the image
+    assert d["texture"].startswith("data:image/jpeg;base64,")
+
+
+def test_viewer_model_of_a_coloured_mesh_and_of_points(tmp_path, monkeypatch):
+    from pipeline import viewer
+
+    V, F = _grid(40)
+    rgb = (V * 255).astype(np.uint8)
+    write_ply_mesh(tmp_path / "c.ply", V, F, rgb)
+    monkeypatch.setattr(viewer, "MAX_FACES", 500)
+    monkeypatch.setattr(viewer, "MAX_POINTS", 100)
+    m = viewer.viewer_model(viewer.ModelSource("c", "c.ply", tmp_path / "c.ply", "mesh"))
+    assert m.mode == "colour" and m.faces_total == 3200 and m.faces_shown <= 500
+    cols = np.frombuffer(base64.b64decode(m.data["colors"]), np.uint8)
+    assert len(cols) == 3 * len(np.frombuffer(base64.b64decode(m.data["positions"]), "<u2")) // 3
+    write_ply_mesh(tmp_path / "g.ply", V, F, np.full((len(V), 3), 180))  # one colour: shaded
+    m = viewer.viewer_model(viewer.ModelSource("g", "g.ply", tmp_path / "g.ply", "mesh"))
+    assert m.mode == "plain" and "colors" not in m.data
+    write_ply_mesh(tmp_path / "p.ply", V, colors=rgb)
+    m = viewer.viewer_model(viewer.ModelSource("p", "p.ply", tmp_path / "p.ply", "points"))
+    assert m.mode == "points" and (m.points_total, m.points_shown) == (len(V), 100)
+    assert "100 of 1,681 points" in m.describe()
+
+
+def test_first_view_looks_where_the_cameras_look():
+    from pipeline.viewer import first_view
+
+    rng = np.random.default_rng(0)
+    V = rng.uniform([-1, -1, 0], [1, 1, 0.3], size=(500, 3))
+    target = np.array([0.2, -0.1, 0.1])
+    cams = []
+    for a in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+        c = target + [2 * np.cos(a), 2 * np.sin(a), 1.0]
+        d = (target - c) / np.linalg.norm(target - c)
+        right = np.cross(d, [0, 0, 1.0])
+        up = np.cross(right / np.linalg.norm(right), d)
+        cams.append((c, d, up))
+    v = first_view(V, cams)
+    np.testing.assert_allclose(v["target"], target, atol=1e-9)
+    np.testing.assert_allclose(v["eye"], cams[0][0])
+    assert np.dot(v["up"], [0, 0, 1]) / np.linalg.norm(v["up"]) > 0.9
+    v = first_view(V, [])  # no cameras: the thinnest direction of the points is up
+    assert abs(np.dot(v["up"], [0, 0, 1])) > 0.99
 
 
 # ------------------------------------------------------------------------------------------
@@ -377,7 +613,7 @@ def test_run_writes_the_report_and_records_export_stages(tmp_path):
     assert st["total"] == "ingest" and st["picture_gradient"] == "pictures"
     assert st["sparse_points"] == "pictures" and set(st) == set(on_disk["exports"])
     imgs = resolved_images(tmp_path / "r1" / "report.html")
-    names = sorted(p.relative_to((tmp_path / "r1").resolve()).as_posix() for p in imgs)
+    names = sorted({p.relative_to((tmp_path / "r1").resolve()).as_posix() for p in imgs})
     assert names == [
         "pictures/gradient.jpg",
         "pictures/gradient.png",
@@ -385,7 +621,8 @@ def test_run_writes_the_report_and_records_export_stages(tmp_path):
         "sparse_points.png",
     ]
     text = (tmp_path / "r1" / "report.html").read_text()
-    metrics = text[text.index("<section id='metrics'>") : text.index("<section id='pictures'>")]
+    start = text.index("<section id='metrics'>")
+    metrics = text[start : text.index("<section id=", start + 1)]
     assert "<h3>toy</h3>" in metrics and "toy.total" not in metrics  # grouped by prefix
     assert '<td>total</td><td class="num">27</td>' in metrics
     assert re.search(r"<th[^>]*>dim_x_m</th>", text)  # measurements.json as a table
@@ -553,11 +790,12 @@ def test_reports_open_in_headless_chromium(browser, tmp_path):
         cfg["pictures"]["blue"] = blue
         run(cfg, job)
     built = time.perf_counter() - t0
-    # 4 exported pictures + the sweep plots (toy.total does not vary; run.* does)
+    # 4 exported pictures, 1 of them again on the first screen (1 stage), + the sweep plots
+    # (toy.total does not vary; run.* does)
     n_plots = len(list((sweep / "1" / "report_files").glob("sweep_*.png")))
     assert n_plots >= 1
-    assert_page_ok(browser, sweep / "1" / "report.html", 4 + n_plots)
-    assert_page_ok(browser, sweep / "0" / "report.html", 4)  # written when 1 run had finished
+    assert_page_ok(browser, sweep / "1" / "report.html", 5 + n_plots)
+    assert_page_ok(browser, sweep / "0" / "report.html", 5)  # written when 1 run had finished
     assert_page_ok(browser, sweep / "report.html", n_plots)
     checked = time.perf_counter() - t0 - built
     print(f"built 2 runs in {built:.1f} s; 3 pages checked in {checked:.1f} s")
@@ -592,3 +830,211 @@ def test_reports_of_a_real_indoor_sweep_open_in_chromium(browser, tmp_path, tmp_
     assert [j.values["cluster.workers"] for j in s.jobs] == [1, 2]
     assert [j.status for j in s.jobs] == ["finished", "finished"]
     assert_page_ok(browser, sweep / "report.html", len(resolved_images(sweep / "report.html")))
+
+
+# ------------------------------------------------------------------------------------------
+# Headless Chromium: the 3D viewer, offline, on the first screen
+# ------------------------------------------------------------------------------------------
+
+SCREEN = (1400, 900)  # the first screen: CSS pixels, device scale 1
+BACKGROUND = (33, 38, 43)  # the viewer's clear colour (viewer.js, 0.13 0.15 0.17)
+
+
+def textured_run(tmp_path: Path) -> Path:
+    """A run folder (fake_run) with a textured square mesh, textured/mesh.glb, over
+    [-1, 1]^2 at z = 0, and a COLMAP model of two cameras 2 above it looking down -z with
+    image up = +y.  Its texture: top half red, bottom half blue, the left quarter green; so in
+    the viewer's first view the top is red, the bottom blue and the left green."""
+    run_dir = fake_run(tmp_path)
+    V = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    uv = (V[:, :2] + 1) / 2  # OBJ convention: v up, so y = +1 is the image's top row
+    image = np.zeros((64, 64, 3), np.uint8)
+    image[:32] = (220, 30, 30)
+    image[32:] = (30, 30, 220)
+    image[:, :16] = (30, 200, 30)
+    write_textured_glb(run_dir / "textured" / "mesh.glb", V, F, uv, image)
+    (run_dir / "sparse").mkdir()
+    # cam_from_world: rotation diag(1, -1, -1) (quaternion w x y z = 0 1 0 0), t = -R C
+    (run_dir / "sparse" / "images.txt").write_text(
+        "# Image list with two lines of data per image:\n"
+        "1 0 1 0 0 0 0 2 1 v0.png\n\n"
+        "2 0 1 0 0 -0.1 0 2 1 v1.png\n\n"
+    )
+    (run_dir / "metrics.json").write_text(json.dumps(HEADLINE_METRICS))
+    (run_dir / "measurements.json").write_text(json.dumps(MEASUREMENTS))
+    man = json.loads((run_dir / "run.json").read_text())
+    man["exports"]["sparse"] = "sparse"
+    man["exports"]["textured_glb"] = "textured/mesh.glb"
+    man["export_stages"].update(sparse="sfm", textured_glb="texture")
+    (run_dir / "run.json").write_text(json.dumps(man))
+    return run_dir
+
+
+def open_report(driver, path: Path, timeout: float = 30.0) -> dict:
+    """Open a report on a 1400 x 900 screen with the network off; wait for the viewer.
+
+    Returns ``{"errors": SEVERE console messages, "images": <img> states, "viewer": {ready,
+    error, faces}, "pixels": the canvas (H, W, 3) uint8, "boxes": {id: [left, top, right,
+    bottom]}, "screen": [w, h], "resources": URLs the page loaded}``."""
+    w, h = SCREEN
+    driver.execute_cdp_cmd(
+        "Emulation.setDeviceMetricsOverride",
+        {"width": w, "height": h, "deviceScaleFactor": 1, "mobile": False},
+    )
+    driver.execute_cdp_cmd("Network.enable", {})
+    offline = {"offline": True, "latency": 0, "downloadThroughput": 0, "uploadThroughput": 0}
+    driver.execute_cdp_cmd("Network.emulateNetworkConditions", offline)
+    try:
+        errors, images = open_page(driver, path)
+        deadline = time.monotonic() + timeout
+        state = None
+        while time.monotonic() < deadline:
+            state = driver.execute_script(
+                "const v = window.reconViewer;"
+                "return v ? {ready: !!v.ready, error: v.error, faces: v.faces || 0} : null;"
+            )
+            if state and (state["ready"] or state["error"]):
+                break
+            time.sleep(0.1)
+        out = driver.execute_script(
+            "const c = document.getElementById('viewer-canvas');"
+            "const box = id => { const e = document.getElementById(id); if (!e) return null;"
+            "  const r = e.getBoundingClientRect(); return [r.left, r.top, r.right, r.bottom]; };"
+            "return {png: c ? c.toDataURL('image/png') : null,"
+            "  boxes: {canvas: box('viewer-canvas'), headline: box('headline')},"
+            "  screen: [window.innerWidth, window.innerHeight],"
+            "  resources: performance.getEntriesByType('resource').map(e => e.name)"
+            "    .concat([location.href])};"
+        )
+        errors += [e["message"] for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+    finally:
+        driver.execute_cdp_cmd(
+            "Network.emulateNetworkConditions",
+            {"offline": False, "latency": 0, "downloadThroughput": -1, "uploadThroughput": -1},
+        )
+        driver.execute_cdp_cmd("Emulation.clearDeviceMetricsOverride", {})
+    pixels = None
+    if out["png"]:
+        raw = base64.b64decode(out["png"].split(",", 1)[1])
+        with Image.open(io.BytesIO(raw)) as im:
+            pixels = np.asarray(im.convert("RGB"))
+    return {"errors": errors, "images": images, "viewer": state, "pixels": pixels, **out}
+
+
+def assert_first_screen(res: dict) -> None:
+    """The viewer and the headline figures lie inside the first 1400 x 900 screen."""
+    w, h = SCREEN
+    assert res["screen"] == [w, h], res["screen"]
+    for name in ("canvas", "headline"):
+        left, top, right, bottom = res["boxes"][name]
+        assert right - left > 300 and bottom - top > 200, (name, res["boxes"][name])
+        assert 0 <= left and 0 <= top and right <= w and bottom <= h, (name, res["boxes"][name])
+
+
+def assert_offline(res: dict) -> None:
+    bad = [u for u in res["resources"] if not u.startswith(("file:", "data:"))]
+    assert bad == [], bad
+
+
+def test_viewer_shows_the_textured_model_offline_on_the_first_screen(browser, tmp_path):
+    run_dir = textured_run(tmp_path)
+    path = report.write_report(run_dir)
+    for name in ("viewer.js", "model.js"):
+        assert (run_dir / "report_files" / name).is_file()
+    text = path.read_text()
+    assert "<script src='report_files/model.js'></script>" in text
+    assert "textured mesh, textured/mesh.glb; 2 faces." in text
+    res = open_report(browser, path)
+    assert res["errors"] == [], res["errors"]
+    assert res["viewer"] == {"ready": True, "error": None, "faces": 2}, res["viewer"]
+    assert_first_screen(res)
+    assert_offline(res)
+    px = res["pixels"].astype(int)
+    H, W = px.shape[:2]
+
+    def colour(fx, fy):
+        return px[int(fy * H), int(fx * W)]
+
+    def near(a, b, tol=40):
+        return bool(np.abs(np.asarray(a) - b).max() <= tol)
+
+    # the texture the right way round: red above, blue below, green on the left
+    assert near(colour(0.5, 0.25), (220, 30, 30)), colour(0.5, 0.25)
+    assert near(colour(0.5, 0.75), (30, 30, 220)), colour(0.5, 0.75)
+    assert near(colour(0.3, 0.5), (30, 200, 30)), colour(0.3, 0.5)
+    assert near(colour(0.02, 0.5), BACKGROUND, 3)  # the square ends inside the canvas
+
+    # a drag turns the model; the reset button brings the first view back
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+
+    first = browser.execute_script("return document.getElementById('viewer-canvas').toDataURL()")
+    canvas = browser.find_element(By.ID, "viewer-canvas")
+    ActionChains(browser).click_and_hold(canvas).move_by_offset(120, 40).release().perform()
+    time.sleep(0.3)
+    turned = browser.execute_script("return document.getElementById('viewer-canvas').toDataURL()")
+    browser.find_element(By.CSS_SELECTOR, "[data-viewer-reset]").click()
+    back = browser.execute_script("return document.getElementById('viewer-canvas').toDataURL()")
+    assert turned != first and back == first
+
+
+def test_viewer_says_so_when_the_model_data_is_missing(browser, tmp_path):
+    run_dir = textured_run(tmp_path)
+    path = report.write_report(run_dir)
+    (run_dir / "report_files" / "model.js").write_text("// nothing\n")
+    res = open_report(browser, path, timeout=5)
+    assert "no model data" in (res["viewer"] or {}).get("error", ""), res["viewer"]
+    text = browser.find_element("id", "viewer-status").text
+    assert "no model data" in text
+    assert res["errors"] == [], res["errors"]  # said on the page, not thrown
+
+
+@pytest.mark.slow
+def test_report_of_a_real_indoor_run_shows_the_model_first(browser, tmp_path, tmp_path_factory):
+    """The README's main job, ``+experiment=indoor`` (the run of tests/test_e2e_full.py, on the
+    cache the end-to-end modules share: whichever module comes second takes it from there).
+    Its report in headless Chromium, offline: the textured mesh drawn (many distinct colours,
+    most of the canvas covered), no console error, viewer and figures on the first screen.
+    ``RECON_REPORT_SCREENSHOT=path.png`` saves the first screen there."""
+    import os
+    import shutil
+
+    run_dir = tmp_path / "indoor"
+    cli(
+        "+experiment=indoor",
+        f"hydra.run.dir={run_dir}",
+        f"cache.root={shared_cache(tmp_path_factory)}",
+    )
+    text = (run_dir / "report.html").read_text()
+    assert "textured mesh, textured/mesh.glb" in text
+    res = open_report(browser, run_dir / "report.html")
+    assert res["errors"] == [], res["errors"]
+    assert res["viewer"]["ready"] and res["viewer"]["error"] is None, res["viewer"]
+    assert 0 < res["viewer"]["faces"] <= 100_000
+    assert_first_screen(res)
+    assert_offline(res)
+    px = res["pixels"]
+    model = np.abs(px.astype(int) - BACKGROUND).max(axis=2) > 12
+    distinct = len(np.unique(px[model].reshape(-1, 3), axis=0))
+    print(f"model pixels {model.mean():.0%}, distinct colours {distinct}")
+    assert model.mean() > 0.15 and distinct > 5000, (model.mean(), distinct)
+    for words in ("registered", "sparse (SfM)", "faces", "PSNR", "metres", "Measured objects"):
+        assert words in text, words
+    shot = tmp_path / "first_screen.png"
+    w, h = SCREEN
+    browser.execute_cdp_cmd(
+        "Emulation.setDeviceMetricsOverride",
+        {"width": w, "height": h, "deviceScaleFactor": 1, "mobile": False},
+    )
+    try:
+        open_report(browser, run_dir / "report.html")
+        browser.execute_cdp_cmd(
+            "Emulation.setDeviceMetricsOverride",
+            {"width": w, "height": h, "deviceScaleFactor": 1, "mobile": False},
+        )
+        browser.save_screenshot(str(shot))
+    finally:
+        browser.execute_cdp_cmd("Emulation.clearDeviceMetricsOverride", {})
+    if os.environ.get("RECON_REPORT_SCREENSHOT"):
+        shutil.copy(shot, os.environ["RECON_REPORT_SCREENSHOT"])
