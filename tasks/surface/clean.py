@@ -18,7 +18,7 @@ import numpy as np
 from pipeline.artifacts import InputError, Progress
 from tasks.core.artifacts import TriangleMesh
 from tasks.core.roi import points_in_box
-from tasks.surface.meshops import MESH_GREY, compact, face_normals, vertex_normals
+from tasks.surface.meshops import MESH_GREY, compact, face_normals, surface_area, vertex_normals
 
 # The pymeshlab filters this stage applies; each must be loaded.
 PYMESHLAB_FILTERS = (
@@ -69,10 +69,12 @@ def clean_mesh(
     colors: np.ndarray | None,
     params,
     progress: Progress = None,
+    auto_edge: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, list[str]]:
     """pymeshlab cleaning of an in-memory mesh (see the module docstring).
 
-    ``vertices`` (V, 3) float64, ``faces`` (F, 3) int, ``colors`` (V, 3) uint8 or None.
+    ``vertices`` (V, 3) float64, ``faces`` (F, 3) int, ``colors`` (V, 3) uint8 or None;
+    ``auto_edge``: the edge length ``target_faces: auto`` aims at (:func:`target_face_count`).
     Returns ``(vertices, faces int32, colors or None, notes)``.
     """
     ml = check_pymeshlab()
@@ -121,7 +123,11 @@ def clean_mesh(
             )
         except ml.PyMeshLabException as exc:  # refuses non-manifold input
             notes.append(f"holes not closed: {exc}")
-    target = target_face_count(params["target_faces"], ms.current_mesh().face_number(), notes)
+    m = ms.current_mesh()
+    area = None
+    if params["target_faces"] == "auto" and auto_edge and m.face_number():
+        area = surface_area(np.asarray(m.vertex_matrix()), np.asarray(m.face_matrix()))
+    target = target_face_count(params["target_faces"], m.face_number(), notes, area, auto_edge)
     if target > 0 and ms.current_mesh().face_number() > target:
         step(
             f"decimated to {target} faces",
@@ -145,21 +151,34 @@ def clean_mesh(
     return V2, F2, C2, notes
 
 
-AUTO_FACE_SHARE = 0.25  # target_faces: auto keeps this share of the faces
+AUTO_FACE_SHARE = 0.25  # target_faces: auto without an edge length keeps this share
+# target_faces: auto with the cloud's surface noise sigma: edges of this many sigmas.
+# Measured: the hand-tuned meshes have edges of 8-10 sigmas of their clouds' noise (the
+# built-in scene 150k faces, the temple 25k: 23k by this rule on its auto-roi cloud), where
+# the atlas carries the detail and the texture of every view lands alike; the temple at
+# 284k faces (a quarter of depth 9's) gave 17.9 dB held out against 21.6 dB at 25k.
+AUTO_EDGE_NOISE = 9.0
 
 
-def target_face_count(value, faces: int, notes: list | None = None) -> int:
+def target_face_count(
+    value, faces: int, notes: list | None = None, area: float | None = None, edge=None
+) -> int:
     """``mesh.target_faces`` as a face count (0: no decimation).
 
-    ``auto``: :data:`AUTO_FACE_SHARE` of the cleaned mesh's ``faces``, edges about twice the
-    surface's own: what the hand-tuned presets chose (the built-in scene 150k of 611k faces
-    at depth 9, the temple 25k at depth 8), where the atlas carries the detail and the
-    noise-scale roughness of the finest mesh goes.
+    ``auto``: with the mesh's ``area`` and an ``edge`` length (Poisson:
+    :data:`AUTO_EDGE_NOISE` times the cloud's surface noise), the faces of equilateral
+    triangles of that edge covering the area, at most ``faces``; without them
+    :data:`AUTO_FACE_SHARE` of ``faces``.
     """
     if value == "auto":
-        target = int(AUTO_FACE_SHARE * faces)
+        if area and edge:
+            target = min(faces, int(round(area / (0.25 * np.sqrt(3.0) * edge * edge))))
+            why = f"triangles of edge {edge:.3g} over an area of {area:.4g}"
+        else:
+            target = int(AUTO_FACE_SHARE * faces)
+            why = f"{AUTO_FACE_SHARE:g} of {faces}"
         if notes is not None:
-            notes.append(f"mesh.target_faces=auto: {target} ({AUTO_FACE_SHARE:g} of {faces})")
+            notes.append(f"mesh.target_faces=auto: {target} ({why})")
         return target
     try:
         return int(value or 0)
@@ -286,6 +305,7 @@ def finish_mesh(
     units: str,
     reference_normals_fn: Callable | None,
     progress: Progress = None,
+    auto_edge: float | None = None,
 ) -> TriangleMesh:
     """Clean, orient, compute normals; the TriangleMesh (raises InputError when empty).
 
@@ -297,7 +317,7 @@ def finish_mesh(
             f"mesh={method}: no faces left before cleaning ({'; '.join(notes) or 'no notes'}); "
             "loosen the trimming / filter parameters or check the input"
         )
-    V, F, C, clean_notes = clean_mesh(V, F, C, params, progress)
+    V, F, C, clean_notes = clean_mesh(V, F, C, params, progress, auto_edge)
     notes += clean_notes
     if len(F) == 0:
         raise InputError(

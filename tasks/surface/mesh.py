@@ -149,8 +149,8 @@ CLEAN_PARAMS: dict = {
     "min_component_share": 0.02,  # drop components with a bbox diagonal below this share of
     # the whole mesh's diagonal (0: keep all)
     "close_holes_max_edges": 30,  # close holes with at most this many boundary edges (0: off)
-    "target_faces": 0,  # quadric decimation to at most this many faces (0: off; auto: a
-    # quarter of the cleaned mesh's faces, tasks.surface.clean.target_face_count)
+    "target_faces": 0,  # quadric decimation to at most this many faces (0: off; auto, Poisson:
+    # edges of 9 sigmas of the cloud's surface noise, tasks.surface.clean.target_face_count)
     "crop_roi": True,  # keep only faces inside the region of interest (when there is one)
     "roi_margin": 0.02,  # ... grown by this share of its size on every side
 }
@@ -245,7 +245,8 @@ DELAUNAY_KEYS = (
 )
 BPA_KEYS = ("radii", "max_points", "orient_normals", "normal_knn", *CLEAN_KEYS)
 
-VERSION = {"poisson": "3", "delaunay": "3", "bpa": "3", "metrics": "2", "views": "2"}
+# poisson 4: target_faces=auto from the cloud's surface noise (edges of AUTO_EDGE_NOISE sigmas)
+VERSION = {"poisson": "4", "delaunay": "3", "bpa": "3", "metrics": "2", "views": "2"}
 
 PoissonMeshConfig = schema(
     "PoissonMeshConfig",

@@ -10,7 +10,7 @@ import numpy as np
 from pipeline.artifacts import InputError, Progress
 from tasks.core.artifacts import PointCloud, SparseModel, TriangleMesh
 from tasks.core.o3d import import_open3d
-from tasks.surface.clean import finish_mesh, reference_from_cloud, roi_keep
+from tasks.surface.clean import AUTO_EDGE_NOISE, finish_mesh, reference_from_cloud, roi_keep
 from tasks.surface.meshops import (
     check_cloud,
     colours_from_points,
@@ -145,6 +145,7 @@ def poisson_mesh(
     F = keep_vertices(F, keep)
     V, F = compact(V, F)[:2]
     C = colours_from_points(V, P, cloud.colors, int(p["color_knn"]))
+    edge = AUTO_EDGE_NOISE * surface_noise(P) if p["target_faces"] == "auto" else None
     return finish_mesh(
-        V, F, C, p, notes, "poisson", cloud.units, reference_from_cloud(P, N), progress
+        V, F, C, p, notes, "poisson", cloud.units, reference_from_cloud(P, N), progress, edge
     )

@@ -147,6 +147,9 @@ def test_auto_target_faces_is_a_quarter_and_bad_values_are_clear():
     notes: list = []
     assert clean.target_face_count("auto", 600_000, notes) == 150_000
     assert "target_faces=auto: 150000" in notes[0]
+    # with an area and an edge: equilateral triangles of that edge over the area, at most all
+    assert clean.target_face_count("auto", 600_000, None, 1.0, 0.01) == 23094
+    assert clean.target_face_count("auto", 20_000, None, 1.0, 0.01) == 20_000
     assert clean.target_face_count(0, 10) == 0 and clean.target_face_count(None, 10) == 0
     assert clean.target_face_count(25000, 10) == 25000
     with pytest.raises(InputError, match="target_faces='many'"):
