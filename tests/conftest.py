@@ -117,6 +117,24 @@ def metrics(run_dir: Path) -> dict:
     return json.loads((Path(run_dir) / "metrics.json").read_text())
 
 
+def object_errors(m: dict, objects) -> list[tuple[str, dict]]:
+    """Per object of the built-in scene: the relative errors of its measured dimensions, area
+    and volume (NaN when it has no volume) from ``metrics.json`` values ``m``; printed."""
+    rows = []
+    for obj in objects:
+        errs = {q: m[f"measure.{obj}.{q}.rel_error"] for q in ("dim_x", "dim_y", "dim_z")}
+        errs["area"] = m[f"measure.{obj}.area.rel_error"]
+        errs["volume"] = m.get(f"measure.{obj}.volume.rel_error", float("nan"))
+        rows.append((obj, errs))
+    print(
+        "\n"
+        + "\n".join(
+            f"{o}: " + ", ".join(f"{q} {100 * e:.2f} %" for q, e in r.items()) for o, r in rows
+        )
+    )
+    return rows
+
+
 @pytest.fixture(scope="session")
 def browser():
     if CHROMIUM is None or not Path(CHROMEDRIVER).exists():

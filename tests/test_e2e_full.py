@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import cli, manifest, metrics, shared_cache, statuses
+from tests.conftest import cli, manifest, metrics, object_errors, shared_cache, statuses
 from tests.engine.test_report import assert_page_ok, resolved_images
 
 pytestmark = pytest.mark.slow
@@ -93,18 +93,7 @@ def test_objects_are_measured_in_metres_within_tolerance(full):
     m = metrics(run_dir)
     meas = json.loads((run_dir / "measurements.json").read_text())
     assert meas["units"] == "m" and meas["metric"] is True
-    rows = []
-    for obj in (*OBJECTS, "block"):
-        errs = {q: m[f"measure.{obj}.{q}.rel_error"] for q in ("dim_x", "dim_y", "dim_z")}
-        errs["area"] = m[f"measure.{obj}.area.rel_error"]
-        errs["volume"] = m.get(f"measure.{obj}.volume.rel_error", float("nan"))
-        rows.append((obj, errs))
-    print(
-        "\n"
-        + "\n".join(
-            f"{o}: " + ", ".join(f"{q} {100 * e:.2f} %" for q, e in r.items()) for o, r in rows
-        )
-    )
+    rows = object_errors(m, (*OBJECTS, "block"))
     for obj, errs in rows:
         dim_tol, tol = (0.03, 0.03) if obj == "block" else (0.01, 0.02)
         for q in ("dim_x", "dim_y", "dim_z"):

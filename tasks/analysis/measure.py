@@ -5,8 +5,12 @@ Reads
       from outside), ``MeshOutput.mesh``; every measurement is taken on it, so a
       ``mesh.*`` change reruns ``measure``;
     * for the scale: the :class:`~tasks.core.artifacts.SparseModel` (``metric`` when the poses are
-      known in metres) and, when ``depth_camera`` is configured, its ``depth_camera.scale``
-      :class:`~tasks.core.artifacts.Metrics` (``scale.model_to_m``, ``scale.spread``);
+      known in metres), when ``depth_camera`` is configured its ``depth_camera.scale``
+      :class:`~tasks.core.artifacts.Metrics` (``scale.model_to_m``, ``scale.spread``), and
+      with ``marker: true`` the ``measure.marker`` :class:`~tasks.analysis.marker.MarkerScale`
+      (a printed board found in the photos and triangulated with the SfM cameras: this
+      stage's own tasks ``measure.marker_detect[<view>]`` and ``measure.marker``, see
+      :mod:`tasks.analysis.marker`);
     * for matching with the ground truth: the ingest :class:`~tasks.core.artifacts.DatasetMeta`
       (``gt_objects``: name, ``dims_m``, ``area_m2``, ``volume_m3``, ``center_m``; world frame,
       metres, z up) and the SfM cameras: the similarity of the SfM camera centres to the true
@@ -22,7 +26,13 @@ Writes
       object's closed mesh, model frame);
     * ``measure.metrics`` (with ground truth and a metric scale): :class:`Metrics`
       ``measure.<object>.<quantity>.rel_error`` for ``dim_x``, ``dim_y``, ``dim_z``, ``area``,
-      ``volume`` (``|measured - true| / true``), ``measure.objects``, ``measure.matched``.
+      ``volume`` (``|measured - true| / true``), ``measure.objects``, ``measure.matched``;
+      the scale used: ``measure.scale_source.<kind>`` = 1 (kind: ``metric``, ``marker``,
+      ``depth_camera``, ``known_distance``, ``known_object``), ``measure.metres_per_unit``,
+      ``measure.scale_rel_uncertainty`` and, where the true scale is known (the SfM cameras
+      against the true ones), ``measure.scale_rel_error``;
+    * with ``marker: true``, ``measure.marker``'s ``marker.*`` metrics and
+      ``measure/marker.json`` (:mod:`tasks.analysis.marker`).
 
 The steps live in :mod:`tasks.analysis.planes` (segmentation), :mod:`~tasks.analysis.closing`,
 :mod:`~tasks.analysis.dimensions`, :mod:`~tasks.analysis.scale`,
@@ -99,15 +109,20 @@ extents of the closed mesh in the gravity-aligned scene frame (up, and the long 
 support plane's own minimum rectangle: ``aabb_scene``) and in the model frame
 (``aabb_model``; with known poses the dataset's frame).
 
-Units: metres when the scale is known, in this order: the model is metric (known poses) or
-the mesh says ``units == "m"``; the depth camera's scale; ``known_distance`` (two model points
-and their distance in metres); ``known_object`` (an object's measured dimension and its size
-in metres).  Otherwise the numbers are in "arbitrary units" and ``how_to_fix`` says what to set.
+Units: metres when the scale is known, in this order (:mod:`tasks.analysis.scale`): the model
+is metric (known poses) or the mesh says ``units == "m"``; the printed marker (``marker``);
+the depth camera's scale; ``known_distance`` (two model points, ``[x, y, z]`` or marker points
+``marker:<id>`` / ``corner:<id>``, and their distance in metres); ``known_object`` (an
+object's measured dimension and its size in metres).  The sources available but not used
+are listed under ``scale.others`` (a check).  Otherwise the numbers are in "arbitrary units"
+and ``how_to_fix`` says what to set.
 
 Uncertainty (1 sigma, an estimate): surface noise ``sigma`` = robust spread of the support
 plane's inliers about the plane; scale: ``scale.spread / sqrt(frames)`` of the depth camera,
-0 for metric poses and user references; closure: the difference between the tapered and the
-vertical base (or between the Poisson re-mesh and the open mesh).
+the marker's bootstrap over views, the triangulation uncertainty of marker points named by
+``known_distance``, 0 for metric poses and user references in model coordinates; closure:
+the difference between the tapered and the vertical base (or between the Poisson re-mesh and
+the open mesh).
 Dimensions ``sqrt(2 sigma^2 + (u_s d)^2)``, area ``sqrt((2 u_s A)^2 + dA_base^2)``, volume
 ``sqrt((A sigma)^2 + (3 u_s V)^2 + dV_base^2)``.
 
@@ -135,6 +150,17 @@ on the older mesh but is not needed now.  Not yet met: on ``+experiment=indoor_h
 +7 % in projection: MVS points fattened around its vertical edges, one closed tube of
 surface at a corner); box / cylinder / sphere there: area 0.48 / 0.47 / 0.27 %.
 
+Measured on ``+experiment=indoor_marker`` (the built-in scene with a printed ChArUco board, no
+depth camera: SfM in arbitrary units, ``fuse=depth``, Poisson decimated to 40k faces,
+``measure.smooth_length=4``; the scale from the marker, 0.052 % off the true one):
+
+    object     dim_x   dim_y   dim_z   area    volume
+    box        0.04 %  0.10 %  0.09 %  0.61 %  0.53 %
+    cylinder   0.59 %  0.41 %  0.46 %  0.70 %  0.48 %
+    sphere     0.03 %  0.15 %  0.15 %  1.00 %  0.38 %
+
+(the textureless block, which MVS alone does not reconstruct, is not measurable there.)
+
 Shapes: vertices (V, 3) float64 model frame, faces (F, 3) int; heights are signed distances to
 the support plane along its normal (model units).
 """
@@ -158,6 +184,16 @@ from tasks.analysis.document import (
     planes_entries,
 )
 from tasks.analysis.groundtruth import gt_metrics, gt_transform, match_ground_truth
+from tasks.analysis.marker import (
+    DETECT_KEYS,
+    MARKER_DEFAULTS,
+    TRIANGULATE_KEYS,
+    MarkerScale,
+    detect_markers,
+    export_marker,
+    marker_scale,
+)
+from tasks.analysis.marker import check_params as check_marker_params
 from tasks.analysis.meshops import (
     area_volume,
     min_area_rect,
@@ -168,7 +204,7 @@ from tasks.analysis.meshops import (
 )
 from tasks.analysis.planes import find_planes, segment, touching
 from tasks.analysis.scale import HOW_TO_FIX, known_object_scale, scale_source
-from tasks.core.artifacts import DatasetMeta, SparseModel, TriangleMesh
+from tasks.core.artifacts import DatasetMeta, ImageArtifact, SparseModel, TriangleMesh
 from tasks.core.outputs import MeasureOutput
 
 log = logging.getLogger(__name__)
@@ -195,8 +231,10 @@ DEFAULT_PARAMS: dict = {
     "face_share": 0.02,  # flat ends: this share of the area facing the axis is a face ...
     "face_angle_deg": 10.0,  # ... within this angle; its median position is the end
     # --- scale (used when the model is not metric and no depth camera gives a scale) ---
-    "known_distance": None,  # {a: [x, y, z], b: [x, y, z], metres: d}, model coordinates
+    "known_distance": None,  # {a: [x, y, z] | marker:<id> | corner:<id>, b: ..., metres: d}
     "known_object": None,  # {name_or_index: "box" | 0, dimension: length|width|height, metres}
+    # --- printed marker (tasks/analysis/marker.py; wins over the depth camera) ---
+    **MARKER_DEFAULTS,
     # --- ground truth ---
     "match_max_rel": 0.5,  # a match is at most this x the true object's diagonal away
 }
@@ -217,6 +255,16 @@ def check_params(p) -> None:
             raise InputError(f"measure.{key}={p[key]!r} must be > 0")
     if p["plane_dist"] is not None and not float(p["plane_dist"]) > 0:
         raise InputError(f"measure.plane_dist={p['plane_dist']!r} must be > 0 (model units)")
+    if p["marker"]:
+        check_marker_params(p)
+    kd = p["known_distance"]
+    if isinstance(kd, dict) and not p["marker"]:
+        named = [kd.get(k) for k in ("a", "b") if isinstance(kd.get(k), str)]
+        if named:
+            raise InputError(
+                f"measure.known_distance names the marker point(s) {', '.join(named)}: set "
+                "measure.marker=true (and the board's measure.marker_* values) to find them"
+            )
 
 
 # ------------------------------------------------------------------------------------------
@@ -337,18 +385,22 @@ def measure_mesh(
     meta: DatasetMeta | None = None,
     depth_scale: Metrics | None = None,
     progress: Progress = None,
+    marker: MarkerScale | None = None,
 ) -> Measurements:
     """Segment ``mesh`` into objects and measure each (see the module docstring).
 
-    ``params``: the measure values (:data:`OBJECT_KEYS`).  The document: ``units`` ("m" or
-    "arbitrary units"), ``metric``, ``scale`` (source, metres per model unit, relative
-    uncertainty), ``how_to_fix`` (without a scale), ``planes`` (kind, normal, inliers,
-    noise), ``objects``: per object ``name``, ``gt_name`` (when matched), ``support_plane``,
-    ``dimensions`` (``length``, ``width``, ``height``), ``aabb_scene`` / ``aabb_model``
-    extents, ``area``, ``volume`` (null with ``volume_problem`` when the closed mesh is not a
-    valid solid), ``centroid`` (model frame, model units), ``uncertainty`` (same units),
-    ``closing`` (cut height, taper, holes), and ``problems`` / ``notes`` for the scene as a
-    whole.  No times: the result of the same mesh is the same document.
+    ``params``: the measure values (:data:`OBJECT_KEYS`); ``marker``: the triangulated
+    marker (``measure.marker``) or None.  The document: ``units`` ("m" or "arbitrary units"),
+    ``metric``, ``scale`` (source, kind, metres per model unit, relative uncertainty, the
+    other sources available as ``others``), ``marker`` (with a marker: board, metres per
+    unit, views and corners, or the problem), ``how_to_fix`` (without a scale), ``planes``
+    (kind, normal, inliers, noise), ``objects``: per object ``name``, ``gt_name`` (when
+    matched), ``support_plane``, ``dimensions`` (``length``, ``width``, ``height``),
+    ``aabb_scene`` / ``aabb_model`` extents, ``area``, ``volume`` (null with
+    ``volume_problem`` when the closed mesh is not a valid solid), ``centroid`` (model
+    frame, model units), ``uncertainty`` (same units), ``closing`` (cut height, taper,
+    holes), and ``problems`` / ``notes`` for the scene as a whole.  No times: the result of
+    the same mesh is the same document.
     """
     t0 = time.perf_counter()
     p = params
@@ -367,7 +419,7 @@ def measure_mesh(
             problems.append("no object found: the mesh has no component large enough")
         log.warning("measure: %s", problems[-1])
 
-    scale = scale_source(mesh, model, depth_scale, p)
+    scale = scale_source(mesh, model, depth_scale, p, marker)
     axes = _support_axes(V, planes)
     base_dist = (
         float(p["plane_dist"])
@@ -388,7 +440,7 @@ def measure_mesh(
     # known object as the scale source (after naming, before converting)
     if not scale["metric"] and p["known_object"] is not None:
         measured = [results[o["_i"]][2] for o in objects]
-        scale = known_object_scale(p["known_object"], objects, measured)
+        scale = {**known_object_scale(p["known_object"], objects, measured), "others": []}
     s = scale["metres_per_unit"] if scale["metric"] else 1.0
     us = scale["rel_uncertainty"] or 0.0
 
@@ -399,8 +451,10 @@ def measure_mesh(
             "metric": bool(scale["metric"]),
             "scale": {
                 "source": scale["source"],
+                "kind": scale["kind"],
                 "metres_per_model_unit": scale["metres_per_unit"],
                 "rel_uncertainty": scale["rel_uncertainty"],
+                "others": scale["others"],
             },
             "frames": "centroid_model and axes_model: model frame (model units); "
             "dimensions, aabb, area, volume, uncertainty: in 'units'",
@@ -411,6 +465,18 @@ def measure_mesh(
             "problems": problems,
         }
     )
+    if marker is not None:
+        doc["marker"] = {
+            "board": dict(marker.board),
+            "metres_per_model_unit": marker.values.get("marker.metres_per_unit"),
+            "rel_uncertainty": marker.values.get("marker.rel_uncertainty"),
+            "markers_seen": marker.values.get("marker.markers_seen"),
+            "views_used": marker.values.get("marker.views_used"),
+            "corners": marker.values.get("marker.points"),
+            "problem": marker.problem or None,
+        }
+    if sim is not None and meta is not None and meta.metric and scale["metric"]:
+        doc["_true_metres_per_unit"] = float(sim[0])  # for measure.scale_rel_error
     if not scale["metric"]:
         doc["how_to_fix"] = HOW_TO_FIX
         log.warning("measure: no metric scale; numbers are in arbitrary units. %s", HOW_TO_FIX)
@@ -443,7 +509,7 @@ def measure_mesh(
 # Tasks and planner
 # ------------------------------------------------------------------------------------------
 
-VERSION = {"objects": "7", "metrics": "1"}
+VERSION = {"objects": "8", "metrics": "2", "marker_detect": "1", "marker": "1"}
 
 MeasureConfig = schema("MeasureConfig", "tasks.analysis.measure:plan_default", DEFAULT_PARAMS)
 CONFIGS = {("measure", "default"): MeasureConfig}
@@ -456,16 +522,51 @@ def objects_task(
     meta: DatasetMeta | None = None,
     model: SparseModel | None = None,
     scale: Metrics | None = None,
+    marker: MarkerScale | None = None,
     progress=None,
 ) -> Measurements:
     """:func:`measure_mesh` of the scene mesh."""
-    return measure_mesh(mesh, params, model, meta, scale, progress)
+    return measure_mesh(mesh, params, model, meta, scale, progress, marker)
+
+
+@task("measure.marker_detect", version=VERSION["marker_detect"], reads=DETECT_KEYS)
+def marker_detect_task(params, image: ImageArtifact):
+    """The printed marker's corners in one photo (:func:`~tasks.analysis.marker.detect_markers`)."""
+    return detect_markers(image, params)
+
+
+@task("measure.marker", version=VERSION["marker"], reads=TRIANGULATE_KEYS)
+def marker_task(
+    params, detections: list, model: SparseModel, meta: DatasetMeta | None = None
+) -> MarkerScale:
+    """The marker triangulated with the SfM cameras, and its scale
+    (:func:`~tasks.analysis.marker.marker_scale`)."""
+    return marker_scale(detections, model, params, meta)
+
+
+def scale_metrics(doc: dict) -> dict:
+    """``measure.scale_source.<kind>``, ``measure.metres_per_unit``,
+    ``measure.scale_rel_uncertainty`` and ``measure.scale_rel_error`` of a document."""
+    sc = doc.get("scale") or {}
+    if not doc.get("metric") or sc.get("metres_per_model_unit") is None:
+        return {}
+    out = {
+        f"measure.scale_source.{sc.get('kind')}": 1,
+        "measure.metres_per_unit": float(sc["metres_per_model_unit"]),
+        "measure.scale_rel_uncertainty": float(sc.get("rel_uncertainty") or 0.0),
+    }
+    true = doc.get("_true_metres_per_unit")
+    if true:
+        out["measure.scale_rel_error"] = abs(out["measure.metres_per_unit"] / true - 1.0)
+    return out
 
 
 @task("measure.metrics", version=VERSION["metrics"])
 def metrics_task(params, measurements: Measurements, meta: DatasetMeta) -> Metrics:
-    """``measure.*.rel_error`` against the ground-truth objects."""
-    return Metrics(values=gt_metrics(measurements, meta))
+    """``measure.*.rel_error`` against the ground-truth objects, and the scale used."""
+    return Metrics(
+        values={**gt_metrics(measurements, meta), **scale_metrics(measurements.document)}
+    )
 
 
 def plan_default(cfg: dict, g) -> MeasureOutput:
@@ -478,6 +579,30 @@ def plan_default(cfg: dict, g) -> MeasureOutput:
         inputs["model"] = g.stage("sfm").model
     if g.configured("depth_camera"):
         inputs["scale"] = g.stage("depth_camera").scale
+    if cfg["marker"]:
+        if not g.configured("sfm"):
+            raise PlanError(
+                "measure.marker=true triangulates the marker with the SfM cameras: configure "
+                "sfm (e.g. sfm=colmap)"
+            )
+        images = g.stage("ingest").images
+        detections = g.map(
+            marker_detect_task,
+            {
+                name: {"inputs": {"image": im}, "describes": f"marker in {name}"}
+                for name, im in images.items()
+            },
+        )
+        inputs["marker"] = g.task(
+            marker_task,
+            inputs={
+                "detections": list(detections.values()),
+                "model": inputs["model"],
+                "meta": inputs["meta"],
+            },
+            exports=export_marker,
+            describes=f"the marker in {len(detections)} photos",
+        )
     objects = g.task(
         objects_task,
         inputs=inputs,

@@ -55,6 +55,23 @@ seeded multi-octave noise for unique fine detail; the block is a constant grey. 
 aliasing, textures are sampled trilinearly from mip-maps (area-based level of detail per
 sample) and colour images are rendered at ``supersample`` x and box-downsampled.
 
+Printed marker (``marker: true``; off by default, and then the scene, its keys and its
+renders are exactly those without): a ChArUco board (OpenCV's ``cv2.aruco.CharucoBoard``:
+``marker_squares_x`` x ``marker_squares_y`` squares of ``marker_square_m``, ArUco markers of
+``marker_length_m`` with ``marker_bits`` x ``marker_bits`` bits from the smallest predefined
+dictionary that holds the board's ids, e.g. ``DICT_4X4_50``) printed on white paper with a
+``MARKER_PAPER_MARGIN_M`` margin, lying flat on the table top, centred at ``marker_center_m``
+(world x, y), its image columns along world +x and its rows along world -y (upright seen from
+above).  Task ``dataset.marker`` (reads :data:`MARKER_KEYS`) gives a :class:`TableMarker`: the
+board and its ground truth (chessboard corners and marker corners in the world frame, metres);
+the scene task takes it as an input only when ``marker`` is true and paints it into the table
+top's texture: each texel's albedo is the area average (8 x 8 samples per texel, in linear
+light) of the board image generated at 0.1 mm per pixel, paper 0.85 and ink 0.03 reflectance.
+Default board: 4 x 4 squares of 50 mm (0.20 m), 37.5 mm markers, ``DICT_4X4_50``, centred at
+(0.37, -0.05) in the free strip right of the cylinder and the sphere; the cameras of the near
+side of the orbit see it (with :mod:`tasks.analysis.marker`'s detector: 14 of the 24 views
+find one of its 8 markers at least, 8 views 4 or more of its 9 corners).
+
 Shading is Lambertian and view-independent (albedo from the texture, in linear light; ambient
 + one directional fill light + one point light with ray-traced hard shadows), so a surface
 point has the same colour in every view up to texture filtering.  Colours are sRGB uint8.
@@ -70,10 +87,12 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.artifacts import Artifact
 from pipeline.artifacts import empty as _empty
 from pipeline.taskdef import defaults, schema, task
 from tasks.core.artifacts import DatasetMeta, RenderedView
 from tasks.core.geometry import intrinsics, look_at
+from tasks.core.marker import aruco_dictionary
 from tasks.core.outputs import DatasetOutput, ViewInput
 from tasks.datasets.render import RENDER_KEYS, check_render_params, render_view, scale_k
 
@@ -102,6 +121,14 @@ DEFAULT_PARAMS: dict = {
     "texture_size": 1024,  # S: every texture is S x S texels
     "sphere_segments": 160,  # longitude segments (latitude rings: half of it)
     "cylinder_segments": 128,
+    # --- marker (task dataset.marker; see the module docstring) ---
+    "marker": False,  # true: a printed ChArUco board lies on the table top
+    "marker_bits": 4,  # its ArUco markers' bits per side (4: the DICT_4X4_* dictionaries)
+    "marker_squares_x": 4,  # chessboard squares along world x
+    "marker_squares_y": 4,  # ... along world y
+    "marker_square_m": 0.05,  # chessboard square side, metres
+    "marker_length_m": 0.0375,  # ArUco marker side (< marker_square_m), metres
+    "marker_center_m": [0.37, -0.05],  # board centre on the table top, world x, y (metres)
     # --- render ---
     "supersample": 2,  # colour images are rendered at this factor and box-downsampled
     "shadows": True,  # ray-traced hard shadows of the point light
@@ -134,6 +161,19 @@ BUILD_KEYS = (
     "sphere_segments",
     "cylinder_segments",
 )
+
+MARKER_KEYS = (
+    "marker",
+    "marker_bits",
+    "marker_squares_x",
+    "marker_squares_y",
+    "marker_square_m",
+    "marker_length_m",
+    "marker_center_m",
+)
+MARKER_PAPER_MARGIN_M = 0.01  # white paper around the board
+MARKER_PX_PER_M = 10_000  # the board image's resolution before it is painted into texels
+MARKER_ALBEDO = (0.03, 0.85)  # ink, paper (linear reflectance)
 
 ROOM_SIZE_M = (5.0, 5.0, 2.6)
 TABLE_TOP_Z_M = 0.75
@@ -200,6 +240,26 @@ class SceneModel(DatasetMeta, stored_as="indoor_scene"):
     build_params: dict = field(default_factory=dict)  # the resolved build parameters
 
 
+@dataclass
+class TableMarker(Artifact, stored_as="indoor_table_marker"):
+    """``dataset.marker``: the printed board on the table top, or ``present=False``.
+
+    ``board``: ``bits``, ``dictionary`` (OpenCV name), ``squares_x`` / ``squares_y``,
+    ``square_m``, ``marker_m``, ``center_m`` [x, y], ``paper_m`` [x0, y0, x1, y1] (the paper,
+    world x, y).  Ground truth, world frame, metres, on the table top (z = ``table_top_z_m``):
+    ``corner_ids`` (C,) the ChArUco corner ids and ``corners_world`` (C, 3) their positions;
+    ``marker_ids`` (M,) and ``marker_corners_world`` (M, 4, 3) each marker's corners in
+    OpenCV's order (top-left, top-right, bottom-right, bottom-left of the board image).
+    """
+
+    present: bool = False
+    board: dict = field(default_factory=dict)
+    corner_ids: np.ndarray = _empty(0, dtype=np.int32)
+    corners_world: np.ndarray = _empty(0, 3)
+    marker_ids: np.ndarray = _empty(0, dtype=np.int32)
+    marker_corners_world: np.ndarray = _empty(0, 4, 3)
+
+
 # ----------------------------------------------------------------------------- params
 
 
@@ -231,6 +291,42 @@ def check_build_params(params) -> dict:
     return out
 
 
+def check_marker_params(params) -> dict:
+    """The :data:`MARKER_KEYS` of ``params``, checked (ValueError naming the value)."""
+    out = {k: params[k] for k in MARKER_KEYS}
+    out["marker"] = bool(out["marker"])
+    for key in ("marker_bits", "marker_squares_x", "marker_squares_y"):
+        if not isinstance(out[key], (int, np.integer)) or isinstance(out[key], bool):
+            raise ValueError(f"{key}={out[key]!r} but expected an int")
+        out[key] = int(out[key])
+    if out["marker_bits"] not in (4, 5, 6, 7):
+        raise ValueError(f"marker_bits={out['marker_bits']} but expected 4, 5, 6 or 7")
+    for key in ("marker_squares_x", "marker_squares_y"):
+        if out[key] < 2:
+            raise ValueError(f"{key}={out[key]} but expected >= 2")
+    sq, mk = float(out["marker_square_m"]), float(out["marker_length_m"])
+    if not 0.0 < mk < sq:
+        raise ValueError(
+            f"marker_length_m={mk} and marker_square_m={sq}: expected 0 < marker < square"
+        )
+    try:
+        cx, cy = (float(v) for v in out["marker_center_m"])
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"marker_center_m={out['marker_center_m']!r} but expected [x, y] (metres)"
+        ) from None
+    out["marker_square_m"], out["marker_length_m"], out["marker_center_m"] = sq, mk, [cx, cy]
+    half_x = out["marker_squares_x"] * sq / 2 + MARKER_PAPER_MARGIN_M
+    half_y = out["marker_squares_y"] * sq / 2 + MARKER_PAPER_MARGIN_M
+    tx, ty = TABLE_SIZE_M[0] / 2, TABLE_SIZE_M[1] / 2
+    if out["marker"] and (abs(cx) + half_x > tx or abs(cy) + half_y > ty):
+        raise ValueError(
+            f"marker_center_m={[cx, cy]}: the {2 * half_x:.3f} x {2 * half_y:.3f} m paper "
+            f"does not fit on the {2 * tx} x {2 * ty} m table top"
+        )
+    return out
+
+
 def resolve_params(overrides: dict | None = None) -> dict:
     """Every value of the scene (the config's defaults with ``overrides``), checked: the
     params to call :func:`build_indoor_scene` and :func:`render_view` with directly (tests,
@@ -239,7 +335,12 @@ def resolve_params(overrides: dict | None = None) -> dict:
         out = defaults(IndoorDatasetConfig, **(overrides or {}))
     except KeyError as exc:
         raise ValueError(f"unknown indoor-scene params: {exc.args[0]}") from None
-    return {**out, **check_build_params(out), **check_render_params(out)}
+    return {
+        **out,
+        **check_build_params(out),
+        **check_marker_params(out),
+        **check_render_params(out),
+    }
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -561,6 +662,117 @@ def _make_textures(size: int, seed: int) -> np.ndarray:
     return np.stack(out)
 
 
+# ----------------------------------------------------------------------------- marker
+
+
+def _charuco_board(m: dict):
+    import cv2
+
+    sx, sy = m["marker_squares_x"], m["marker_squares_y"]
+    name, dictionary = aruco_dictionary(m["marker_bits"], sx * sy // 2)
+    board = cv2.aruco.CharucoBoard((sx, sy), m["marker_square_m"], m["marker_length_m"], dictionary)
+    return name, board
+
+
+def build_table_marker(params) -> TableMarker:
+    """The board of the :data:`MARKER_KEYS` of ``params`` and its ground truth (see
+    :class:`TableMarker`); ``present=False`` when ``marker`` is false."""
+    m = check_marker_params(params)
+    if not m["marker"]:
+        return TableMarker(present=False)
+    name, board = _charuco_board(m)
+    sq = m["marker_square_m"]
+    w, h = m["marker_squares_x"] * sq, m["marker_squares_y"] * sq
+    cx, cy = m["marker_center_m"]
+    x0, y_top = cx - w / 2, cy + h / 2
+
+    def world(board_xy: np.ndarray) -> np.ndarray:  # board frame: x right, y down the image
+        b = np.asarray(board_xy, np.float64).reshape(-1, 3)
+        return np.stack([x0 + b[:, 0], y_top - b[:, 1], np.full(len(b), TABLE_TOP_Z_M)], 1)
+
+    corners = np.asarray(board.getChessboardCorners(), np.float64)
+    obj = np.asarray(board.getObjPoints(), np.float64)  # (M, 4, 3)
+    pm = MARKER_PAPER_MARGIN_M
+    return TableMarker(
+        present=True,
+        board={
+            "kind": "charuco",
+            "bits": m["marker_bits"],
+            "dictionary": name,
+            "squares_x": m["marker_squares_x"],
+            "squares_y": m["marker_squares_y"],
+            "square_m": sq,
+            "marker_m": m["marker_length_m"],
+            "center_m": [cx, cy],
+            "paper_m": [x0 - pm, y_top - h - pm, x0 + w + pm, y_top + pm],
+        },
+        corner_ids=np.arange(len(corners), dtype=np.int32),
+        corners_world=world(corners),
+        marker_ids=np.asarray(board.getIds(), np.int32).reshape(-1),
+        marker_corners_world=world(obj).reshape(-1, 4, 3),
+    )
+
+
+def _paint_marker(texture: np.ndarray, marker: TableMarker) -> np.ndarray:
+    """The table top's texture (S, S, 3) uint8 sRGB with the board painted in (a copy).
+
+    The table top's uv: u = (x + tx / 2) / tx along columns, v = (ty / 2 - y) / ty along rows
+    (``_box``'s +z face); each texel of the paper gets the area average of the board image
+    (8 x 8 point samples, linear light) and keeps its own colour where the paper covers only
+    part of it.
+    """
+    import cv2
+
+    from tasks.datasets.render import _SRGB_TO_LINEAR, _linear_to_srgb_u8
+
+    b = marker.board
+    board = cv2.aruco.CharucoBoard(
+        (b["squares_x"], b["squares_y"]),
+        b["square_m"],
+        b["marker_m"],
+        cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, b["dictionary"])),
+    )
+    w, h = b["squares_x"] * b["square_m"], b["squares_y"] * b["square_m"]
+    r = MARKER_PX_PER_M
+    img = board.generateImage((round(w * r), round(h * r)), marginSize=0, borderBits=1)
+    ink = img.astype(np.float32) / 255.0  # 1 white, 0 black
+    cx, cy = b["center_m"]
+    x0, y_top = cx - w / 2, cy + h / 2
+    px0, py0, px1, py1 = b["paper_m"]
+    size = texture.shape[0]
+    tx, ty = TABLE_SIZE_M[0], TABLE_SIZE_M[1]
+    c0 = max(int(math.floor((px0 + tx / 2) / tx * size)), 0)
+    c1 = min(int(math.ceil((px1 + tx / 2) / tx * size)), size)
+    r0 = max(int(math.floor((ty / 2 - py1) / ty * size)), 0)
+    r1 = min(int(math.ceil((ty / 2 - py0) / ty * size)), size)
+    cols, rows = np.meshgrid(np.arange(c0, c1), np.arange(r0, r1))
+    k = 8
+    refl = np.zeros(cols.shape, np.float64)
+    cover = np.zeros(cols.shape, np.float64)
+    for a in (np.arange(k) + 0.5) / k:
+        x = -tx / 2 + (cols + a) / size * tx
+        for bb in (np.arange(k) + 0.5) / k:
+            y = ty / 2 - (rows + bb) / size * ty
+            on_paper = (x > px0) & (x < px1) & (y > py0) & (y < py1)
+            bx = np.round((x - x0) * r - 0.5).astype(np.int64)
+            by = np.round((y_top - y) * r - 0.5).astype(np.int64)
+            on_board = (bx >= 0) & (bx < ink.shape[1]) & (by >= 0) & (by < ink.shape[0])
+            white = np.where(
+                on_board,
+                ink[np.clip(by, 0, ink.shape[0] - 1), np.clip(bx, 0, ink.shape[1] - 1)],
+                1.0,
+            )
+            lo, hi = MARKER_ALBEDO
+            refl += np.where(on_paper, lo + (hi - lo) * white, 0.0)
+            cover += on_paper
+    share = (cover / (k * k))[..., None]
+    refl = (refl / np.maximum(cover, 1))[..., None]
+    out = np.array(texture, copy=True)
+    lin = _SRGB_TO_LINEAR[out[r0:r1, c0:c1]].astype(np.float64)
+    out[r0:r1, c0:c1] = _linear_to_srgb_u8(lin * (1.0 - share) + refl * share)
+    return out
+
+
 # ----------------------------------------------------------------------------- build
 
 
@@ -578,11 +790,12 @@ def _orbit_poses(p: dict) -> np.ndarray:
     )
 
 
-def build_indoor_scene(params: dict) -> SceneModel:
+def build_indoor_scene(params: dict, marker: TableMarker | None = None) -> SceneModel:
     """Build the indoor scene: geometry, textures, lights, cameras, ground truth.
 
     ``params``: a mapping with the :data:`BUILD_KEYS` (e.g. :func:`resolve_params`; nothing is
-    filled in, render keys are ignored).  Deterministic in ``params``.
+    filled in, render keys are ignored).  ``marker``: a board to paint on the table top
+    (:func:`build_table_marker`; None or not ``present``: none).  Deterministic in its inputs.
     """
     p = check_build_params(params)
     mb = _MeshBuilder()
@@ -683,6 +896,9 @@ def build_indoor_scene(params: dict) -> SceneModel:
     K_depth = scale_k(K, s)
     n = p["n_views"]
     poses = _orbit_poses(p)
+    textures = _make_textures(p["texture_size"], p["seed"])
+    if marker is not None and marker.present:
+        textures[mid["table_top"]] = _paint_marker(textures[mid["table_top"]], marker)
 
     scene = SceneModel(
         names=[f"view_{i:03d}" for i in range(n)],
@@ -705,7 +921,7 @@ def build_indoor_scene(params: dict) -> SceneModel:
         face_material=face_material,
         face_uv=face_uv,
         face_normals=face_normals,
-        textures=_make_textures(p["texture_size"], p["seed"]),
+        textures=textures,
         material_names=list(MATERIALS),
         lights=_json_copy(LIGHTS),
         K_depth=K_depth,
@@ -718,13 +934,16 @@ def build_indoor_scene(params: dict) -> SceneModel:
         build_params={k: p[k] for k in BUILD_KEYS},
     )
     log.info(
-        "indoor scene: %d views, %d vertices, %d faces, %d textures of %d px, extent %.3f m",
+        "indoor scene: %d views, %d vertices, %d faces, %d textures of %d px, extent %.3f m%s",
         n,
         len(verts),
         len(faces),
         len(MATERIALS),
         p["texture_size"],
         scene.scene_extent_m,
+        f", marker {marker.board['dictionary']} on the table"
+        if marker is not None and marker.present
+        else "",
     )
     return scene
 
@@ -792,7 +1011,7 @@ def gt_objects_json(scene: SceneModel) -> dict:
 # Stage wiring: config schema and planner (declarative; the engine runs the tasks)
 # ------------------------------------------------------------------------------------------
 
-VERSION = {"build": "1", "render": "1"}
+VERSION = {"build": "1", "render": "1", "marker": "1"}
 
 
 # ``dataset=indoor``: every key of DEFAULT_PARAMS (see its comments) is a config value.
@@ -803,8 +1022,61 @@ CONFIGS = {("dataset", "indoor"): IndoorDatasetConfig}
 
 
 @task("dataset.scene", version=VERSION["build"], reads=BUILD_KEYS)
-def _build_task(params) -> SceneModel:
-    return build_indoor_scene(params)
+def _build_task(params, marker: TableMarker | None = None) -> SceneModel:
+    return build_indoor_scene(params, marker)
+
+
+@task("dataset.marker", version=VERSION["marker"], reads=MARKER_KEYS)
+def _marker_task(params) -> TableMarker:
+    """The board, or ``present=False``.  Planned in every graph of the scene, so that its
+    values enter a key (the key contract) while the scene without a marker keeps its key:
+    the scene task takes it as an input only when ``marker`` is true."""
+    return build_table_marker(params)
+
+
+def export_marker(marker: TableMarker, run_dir: Path) -> dict:
+    """``ground_truth/marker.json`` (board and corners, world frame, metres) and
+    ``ground_truth/marker.png`` (the board, printable at 0.1 mm per pixel); nothing without
+    a marker."""
+    import json
+
+    import cv2
+
+    if not marker.present:
+        return {}
+    out = Path(run_dir) / "ground_truth"
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "units": "m",
+        "frame": "world: z up, origin at the floor centre below the table-top centre",
+        "board": _json_copy(marker.board),
+        "corners": {
+            str(int(i)): [float(v) for v in p]
+            for i, p in zip(marker.corner_ids, marker.corners_world, strict=True)
+        },
+        "markers": {
+            str(int(i)): [[float(v) for v in p] for p in c]
+            for i, c in zip(marker.marker_ids, marker.marker_corners_world, strict=True)
+        },
+    }
+    (out / "marker.json").write_text(json.dumps(doc, indent=2))
+    _, board = _charuco_board(
+        {
+            "marker_squares_x": marker.board["squares_x"],
+            "marker_squares_y": marker.board["squares_y"],
+            "marker_bits": marker.board["bits"],
+            "marker_square_m": marker.board["square_m"],
+            "marker_length_m": marker.board["marker_m"],
+        }
+    )
+    w = marker.board["squares_x"] * marker.board["square_m"]
+    h = marker.board["squares_y"] * marker.board["square_m"]
+    px = MARKER_PX_PER_M // 10  # 1 mm per pixel is plenty to look at
+    cv2.imwrite(str(out / "marker.png"), board.generateImage((round(w * px), round(h * px))))
+    return {
+        "ground_truth_marker": "ground_truth/marker.json",
+        "marker_board": "ground_truth/marker.png",
+    }
 
 
 @task("dataset.render", version=VERSION["render"], reads=RENDER_KEYS)
@@ -826,8 +1098,15 @@ def export_ground_truth(scene: SceneModel, run_dir: Path) -> dict:
 
 
 def plan_indoor(cfg: dict, g) -> DatasetOutput:
-    """One scene task, then one render task per view."""
-    scene = g.task(_build_task, exports=export_ground_truth, describes="built-in indoor scene")
+    """The marker task, one scene task (with the marker as its input when there is one),
+    then one render task per view."""
+    marker = g.task(_marker_task, exports=export_marker, describes="printed marker on the table")
+    scene = g.task(
+        _build_task,
+        inputs={"marker": marker} if cfg["marker"] else None,
+        exports=export_ground_truth,
+        describes="built-in indoor scene" + (" with a printed marker" if cfg["marker"] else ""),
+    )
     names = [f"view_{i:03d}" for i in range(int(cfg["n_views"]))]
     renders = g.map(
         _render_task,

@@ -306,7 +306,7 @@ def test_bad_params():
 
 
 def test_build_and_render_keys_split_the_values():
-    assert list(S.BUILD_KEYS) + list(R.RENDER_KEYS) == list(S.DEFAULT_PARAMS)
+    assert list(S.BUILD_KEYS) + list(S.MARKER_KEYS) + list(R.RENDER_KEYS) == list(S.DEFAULT_PARAMS)
     assert R.RENDER_KEYS == S.RENDER_KEYS
 
 
