@@ -303,7 +303,10 @@ def fuse_depth_maps(
     footprints: list[np.ndarray] = []
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     for i, dm in enumerate(depth_maps):
-        X, nrm, _, foot = _view_points(dm, None)
+        X_all, nrm_all, _, foot = _view_points(dm, None)
+        # only what the region of interest keeps is worth projecting into the other maps
+        inside = points_in_box(X_all, *roi) if roi is not None else np.ones(len(X_all), bool)
+        X, nrm = X_all[inside], nrm_all[inside]
         has_normals = bool(np.any(nrm))
         count = np.ones(len(X), np.int32)
         for j, (K, pose, D, N) in enumerate(cams):
@@ -324,14 +327,14 @@ def fuse_depth_maps(
                 nj = N[vi, ui].astype(np.float64) @ np.ascontiguousarray(pose[:, :3])
                 agree &= np.einsum("ij,ij->i", nj, nrm) >= cos_max
             count += agree
-        sel = count >= min_views
-        if roi is not None:
-            sel &= points_in_box(X, *roi)
-        kept.append((sel, count[sel].astype(np.float32)))
+        agreed = count >= min_views
+        sel = np.zeros(len(X_all), bool)
+        sel[inside] = agreed
+        kept.append((sel, count[agreed].astype(np.float32)))
         footprints.append(foot[sel].astype(np.float32))
-        if sel.any():
-            lo = np.minimum(lo, X[sel].min(axis=0))
-            hi = np.maximum(hi, X[sel].max(axis=0))
+        if agreed.any():
+            lo = np.minimum(lo, X[agreed].min(axis=0))
+            hi = np.maximum(hi, X[agreed].max(axis=0))
         if progress is not None:
             progress(f"view {i + 1}/{n}")
     raw = sum(int(s.sum()) for s, _ in kept)
