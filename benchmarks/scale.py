@@ -103,8 +103,11 @@ projects each view's points into every other depth map facing the same way, half
 the orbit, so its time is quadratic in the views).
 Peak memory at 200 views: fusion 2,989 MiB of process (its own rise 2,177 MiB, about 11 MiB
 per 320x240 view: it holds every view's points at once), meshing 2,396 MiB of process (what
-fusion left, its own rise 5 MiB; 145 MiB at 25 views): under 8 GB (target met at 320x240;
-at the default 640x480 fusion's rise would be about 4x, some 8.5 GiB: not measured).  The
+fusion left, its own rise 5 MiB; 145 MiB at 25 views): under 8 GB (the one-pass fusion of
+that run; fusion now works in two passes, and at the default 640x480 with 200 views it
+peaks at 3.1 GB: ``benchmarks/fusion_memory.py``; ``--size 640x480`` runs this script at
+that size, where SfM and plane sweep take most of an hour on 2 cores: 200 views registered,
+matching 613 s and mapping 1,295 s on a loaded machine, not run to the end).  The
 F-scores fall with the view count (dense precision 0.93 at 25 views, 0.74 at 100) with
 ``fuse.min_views=2`` held fixed: with more, closer views, more stray depths find a second
 map that agrees.  Planning 10,000 cached tasks: 0.28 s (target: under 2 s), and the whole
@@ -129,15 +132,17 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 REPO = Path(__file__).resolve().parents[1]
-OVERRIDES = [
-    "+experiment=indoor_dense",
-    "mesh=poisson",
-    "dataset.width=320",
-    "dataset.height=240",
-    "dataset.fx=262.5",
-    "dataset.fy=262.5",
-    "cluster.kind=sync",
-]
+OVERRIDES = ["+experiment=indoor_dense", "mesh=poisson", "cluster.kind=sync"]
+
+
+def size_overrides(size: str) -> list[str]:
+    """``WxH`` as dataset overrides, the focal scaled to keep the default field of view
+    (525 px at the default 640x480)."""
+    w, h = (int(x) for x in size.lower().split("x"))
+    f = 525.0 * w / 640.0
+    return [f"dataset.width={w}", f"dataset.height={h}", f"dataset.fx={f:g}", f"dataset.fy={f:g}"]
+
+
 # Rows in pipeline order; a task the run has but this list lacks is appended.
 ORDER = [
     "dataset.scene",
@@ -229,7 +234,7 @@ class _MatchLog(logging.Handler):
             self.lines.append(msg)
 
 
-def run_one(n: int, work: Path, out: Path) -> None:
+def run_one(n: int, work: Path, out: Path, size: str = "320x240") -> None:
     """One view count, in this (fresh) process; writes its figures to ``out`` (JSON)."""
     # Every task in this process, where its memory is measured (no worker pool of
     # tasks.core.procpool for the SIFT extraction: under the sync scheduler it would run
@@ -245,7 +250,14 @@ def run_one(n: int, work: Path, out: Path) -> None:
     sfm_log = logging.getLogger("tasks.sparse.sfm")
     sfm_log.setLevel(logging.INFO)
     sfm_log.addHandler(match_log)
-    cfg = compose_config([*OVERRIDES, f"dataset.n_views={n}", f"cache.root={work / 'cache'}"])
+    cfg = compose_config(
+        [
+            *OVERRIDES,
+            *size_overrides(size),
+            f"dataset.n_views={n}",
+            f"cache.root={work / 'cache'}",
+        ]
+    )
     baseline = _rss()
     t0 = time.perf_counter()
     with _RssByTask() as rss:
@@ -400,12 +412,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, nargs="*", default=[25, 50, 100, 200])
     ap.add_argument("--planning", type=int, nargs="*", default=[1000, 5000, 10000])
+    ap.add_argument("--size", default="320x240", help="image size WxH (default 320x240)")
     ap.add_argument("--work", help="keep caches and run folders here (default: a temp folder)")
     ap.add_argument("--one", type=int, help=argparse.SUPPRESS)  # internal: one view count
     ap.add_argument("--out", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one is not None:
-        run_one(args.one, Path(args.work), Path(args.out))
+        run_one(args.one, Path(args.work), Path(args.out), args.size)
         return
     with tempfile.TemporaryDirectory(prefix="scale_") as tmp:
         work = Path(args.work) if args.work else Path(tmp)
@@ -417,6 +430,7 @@ def main() -> None:
             folder.mkdir(parents=True)
             out = folder / "figures.json"
             cmd = [sys.executable, __file__, "--one", str(n), "--work", str(folder)]
+            cmd += ["--size", args.size]
             print(f"{n} views ...", flush=True)
             subprocess.run([*cmd, "--out", str(out)], cwd=REPO, check=True)
             results.append(json.loads(out.read_text()))
