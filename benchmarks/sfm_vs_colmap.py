@@ -16,7 +16,8 @@ then ``sfm.match``, then ``sfm.map``; wall seconds of each.  Accuracy:
 registered views and mean reprojection error (COLMAP's ``model_analyzer``; ours from the
 model).  Printed side by side.
 
-Measured here (2 cores, 2026-12-17; Sceaux, 11 photos of 2832x2128, SIFT at 1600 px), seconds:
+Measured here (2 cores, 2026-12-17; Sceaux, 11 photos of 2832x2128, SIFT at 1600 px), seconds.
+Earlier, separate runs:
 
     stage            COLMAP 3.8   ours: SIFT in threads   ours: SIFT in processes
     extraction        23.5-25.9          44.1                  26.9, 28.5
@@ -26,10 +27,21 @@ Measured here (2 cores, 2026-12-17; Sceaux, 11 photos of 2832x2128, SIFT at 1600
     reproj. (px)    1.107-1.111         1.093                  1.093
 
 pycolmap's SIFT holds the GIL, so in the engine's threads two extractions ran one after the
-other; in worker processes (:mod:`tasks.core.procpool`) they run side by side and extraction
-is within 4-15 % of COLMAP's (each extraction also reads its photo from the cache and the
-11 photos leave one core idle for the last one, as they do COLMAP's).  Matching and mapping
-are faster than COLMAP's at equal accuracy.
+other; in worker processes (:mod:`tasks.core.procpool`) they run side by side.  Then the
+store wrote each 18 MB photo in zarr's automatic chunks with zstd's default level (0.75 s a
+photo, read back 0.17 s); in slabs of 8 MiB with zstd level 1 it is 0.17 s and 0.04 s.  Three
+runs of this script after that (both sides in each run, on the same quiet machine):
+
+    stage            COLMAP 3.8           ours
+    extraction       35.2, 30.8, 26.2     29.5, 27.5, 27.6
+    matching         52.1, 47.1, 48.4     19.1, 15.7, 14.1
+    mapping          18.1, 21.2, 21.4     15.6, 12.8, 12.8
+    registered       11                   11
+    reproj. (px)     1.099, 1.110, 1.097  1.093
+
+Matching and mapping are faster than COLMAP's in every run at equal accuracy; extraction is
+at COLMAP's time within the spread of its runs (faster in two of the three, 5 % slower in the
+third; medians 27.6 against 30.8 s).
 """
 
 from __future__ import annotations
