@@ -272,6 +272,7 @@ class LiveLine:
         self.bar.update(1)
 
     def close(self) -> None:
+        self.bar.refresh()  # the last count drawn, even within mininterval of the previous
         self.bar.close()
         root = logging.getLogger()
         for old, new in self.swapped:

@@ -10,7 +10,7 @@ the reference.  Then, on a second cache, ``--trials`` trials, each:
    do, a different part each time; the first trial starts from an empty cache);
 2. starts the same command and SIGKILLs its whole process group either at a random moment
    of the expected remaining work (odd trials) or the instant a result is being written,
-   i.e. as soon as ``tmp/`` holds a partial result, plus 0-40 ms (even trials: kills inside
+   i.e. as soon as ``tmp/`` holds a partial result, plus 0-4 ms (even trials: kills inside
    array writes, the moments a torn write would show);
 3. records where the kill landed (partial results left in ``tmp/``, results in the cache);
 4. runs the command again to completion, then checks: the same task keys as the clean run,
@@ -102,7 +102,9 @@ def _kill_run(overrides, cache, run_dir, mode, delay_s, rng) -> tuple[float | No
         if mode == "random" and now >= deadline:
             break
         if mode == "write" and now >= t0 + 2.0 and tmp.is_dir() and any(tmp.iterdir()):
-            time.sleep(rng.uniform(0.0, 0.04))
+            # a few ms at most: a 320x240 render is written in ~15 ms since the store's
+            # slabs and zstd level 1 (0-40 ms let every write of the suite's trial finish)
+            time.sleep(rng.uniform(0.0, 0.004))
             break
         time.sleep(0.002 if mode == "write" else 0.01)
     if proc.poll() is not None:
