@@ -85,8 +85,24 @@ def _run(overrides, cache, run_dir) -> tuple[dict, float]:
     return json.loads((run_dir / "run.json").read_text()), time.perf_counter() - t0
 
 
+WRITE_ATTEMPTS = 5  # a "write" trial starts the run again (resuming) until a kill cuts a write
+
+
 def _kill_run(overrides, cache, run_dir, mode, delay_s, rng) -> tuple[float | None, int]:
-    """Start a run, SIGKILL it; returns (seconds at the kill or None, partial writes)."""
+    """Start a run, SIGKILL it; returns (seconds at the kill or None, partial writes).
+
+    In ``write`` mode a kill that came just after the write it aimed at (a loaded machine
+    can let a short write finish between seeing it and the signal) leaves no partial
+    result: the run is started again on the same cache, resuming, and killed at its next
+    write, up to :data:`WRITE_ATTEMPTS` times."""
+    for _attempt in range(WRITE_ATTEMPTS if mode == "write" else 1):
+        at, partial = _kill_once(overrides, cache, run_dir, mode, delay_s, rng)
+        if at is None or partial:
+            break
+    return at, partial
+
+
+def _kill_once(overrides, cache, run_dir, mode, delay_s, rng) -> tuple[float | None, int]:
     proc = subprocess.Popen(
         _cmd(overrides, cache, run_dir),
         cwd=REPO,
