@@ -35,7 +35,7 @@ AUTO_CELL_SPACINGS = 2.0
 AUTO_CELL_NOISE = 2.0
 
 
-def auto_depth(points: np.ndarray, scale: float) -> tuple[int, str]:
+def auto_depth(points: np.ndarray, scale: float, noise: float | None = None) -> tuple[int, str]:
     """Octree depth for a cloud (``mesh.depth=auto``) and the sentence that says why.
 
     The finest cell worth solving for is what the cloud resolves: no smaller than
@@ -47,7 +47,7 @@ def auto_depth(points: np.ndarray, scale: float) -> tuple[int, str]:
     """
     P = np.asarray(points, np.float64).reshape(-1, 3)
     spacing = median_spacing(P)
-    noise = surface_noise(P)
+    noise = surface_noise(P) if noise is None else float(noise)
     cell = max(AUTO_CELL_SPACINGS * spacing, AUTO_CELL_NOISE * noise)
     cube = float(scale) * float(np.max(P.max(axis=0) - P.min(axis=0)))
     depth = int(np.clip(np.round(np.log2(cube / cell)), AUTO_MIN_DEPTH, AUTO_MAX_DEPTH))
@@ -75,9 +75,13 @@ def poisson_mesh(
 
     p = params
     P = check_cloud(cloud, "poisson")
+    # the cloud's surface noise, measured once for depth=auto and target_faces=auto
+    auto = "auto" in (p["depth"], p["target_faces"])
+    noise = surface_noise(P) if auto else None
+
     chosen = None
     if p["depth"] == "auto":
-        depth, chosen = auto_depth(P, float(p["scale"]))
+        depth, chosen = auto_depth(P, float(p["scale"]), noise)
         log.info(chosen)
     else:
         try:
@@ -145,7 +149,7 @@ def poisson_mesh(
     F = keep_vertices(F, keep)
     V, F = compact(V, F)[:2]
     C = colours_from_points(V, P, cloud.colors, int(p["color_knn"]))
-    edge = AUTO_EDGE_NOISE * surface_noise(P) if p["target_faces"] == "auto" else None
+    edge = AUTO_EDGE_NOISE * noise if p["target_faces"] == "auto" else None
     return finish_mesh(
         V, F, C, p, notes, "poisson", cloud.units, reference_from_cloud(P, N), progress, edge
     )
