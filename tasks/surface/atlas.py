@@ -198,3 +198,180 @@ def build_atlas(
     corner_px[unseen] = (pos[-1, 0] + 1.5, pos[-1, 1] + 1.5)
     info = {"atlas_width": width, "atlas_height": height, "atlas_scale": float(scale)}
     return atlas, corner_px, info
+
+
+def rasterize_faces(corner_px: np.ndarray, faces: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) int64 atlas buffer of the face each texel lies in (-1: none).
+
+    ``corner_px``: (F, 3, 2) atlas positions of the corners (pixel-centre coordinates, texel
+    (x, y) centred at x, y); ``faces``: the face indices to draw.  OpenCV fills each triangle
+    at 1/16 texel precision (``fillConvexPoly``; a texel whose centre is on a shared edge goes
+    to the face drawn last).
+    """
+    import cv2
+
+    H, W = shape
+    ids = np.full((H, W), -1, np.int32)
+    pts = np.rint(np.asarray(corner_px, np.float64)[faces] * 16.0).astype(np.int32)
+    for f, tri in zip(np.asarray(faces, np.int64), pts):
+        cv2.fillConvexPoly(ids, tri, int(f), lineType=cv2.LINE_8, shift=4)
+    return ids.astype(np.int64)
+
+
+def barycentric(tri: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(n, 3) barycentric coordinates of the points ``xy`` (n, 2) in the triangles ``tri``
+    (n, 3, 2); degenerate triangles give their first corner (1, 0, 0)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    v0, v1, v2 = b - a, c - a, xy - a
+    d00 = np.einsum("ij,ij->i", v0, v0)
+    d01 = np.einsum("ij,ij->i", v0, v1)
+    d11 = np.einsum("ij,ij->i", v1, v1)
+    d20 = np.einsum("ij,ij->i", v2, v0)
+    d21 = np.einsum("ij,ij->i", v2, v1)
+    den = d00 * d11 - d01 * d01
+    ok = np.abs(den) > 1e-12 * np.maximum(d00 * d11, 1e-300)
+    den = np.where(ok, den, 1.0)
+    w1 = np.where(ok, (d11 * d20 - d01 * d21) / den, 0.0)
+    w2 = np.where(ok, (d00 * d21 - d01 * d20) / den, 0.0)
+    return np.stack([1.0 - w1 - w2, w1, w2], 1)
+
+
+def blend_atlas(
+    atlas: np.ndarray,
+    corner_px: np.ndarray,
+    V: np.ndarray,
+    F: np.ndarray,
+    labels: np.ndarray,
+    weights: np.ndarray,
+    views: Sequence[TextureView],
+    gains: np.ndarray | None = None,
+) -> tuple[np.ndarray, int]:
+    """The atlas with every textured texel set to the weighted mean of its views (step 7).
+
+    Each texel inside a textured face's atlas triangle is lifted to its surface point (the
+    face's corners interpolated with the texel's barycentric coordinates), projected into
+    every view with a non-zero ``weights[l, f]`` (L, F) for its face and sampled there
+    (bilinear); the texel takes the weighted mean, each view's colour times its ``gains[l]``
+    (L, 3) when given.  Texels outside the triangles (patch padding) keep their view's image.
+    Returns the blended atlas and the number of texels blended.
+    """
+    H, W = atlas.shape[:2]
+    seen = np.flatnonzero(labels >= 0)
+    ids = rasterize_faces(corner_px, seen, (H, W))
+    ty, tx = np.nonzero(ids >= 0)
+    if len(tx) == 0:
+        return atlas, 0
+    tf = ids[ty, tx]
+    bary = barycentric(
+        np.asarray(corner_px, np.float64)[tf], np.stack([tx, ty], 1).astype(np.float64)
+    )
+    X = np.einsum("nk,nkj->nj", bary, V[F[tf]])
+    acc = np.zeros((len(tf), 3))
+    wsum = np.zeros(len(tf))
+    for lv, view in enumerate(views):
+        w = weights[lv, tf]
+        sel = np.flatnonzero(w > 0)
+        if len(sel) == 0:
+            continue
+        u, v, _ = project_uvz(view.K, view.cam_from_world, X[sel])
+        c = bilinear(view.rgb, u, v)
+        if gains is not None:
+            c = c * gains[lv]
+        acc[sel] += w[sel, None] * c
+        wsum[sel] += w[sel]
+    ok = wsum > 0
+    out = atlas.copy()
+    out[ty[ok], tx[ok]] = np.clip(np.rint(acc[ok] / wsum[ok, None]), 0, 255).astype(np.uint8)
+    return out, int(ok.sum())
+
+
+def exposure_gains(
+    colour: np.ndarray, weights: np.ndarray, iterations: int = 4, min_level: float = 16.0
+) -> np.ndarray:
+    """(L, 3) per-view RGB gains bringing every view's face colours to their consensus.
+
+    ``colour``: (L, F, 3) mean colour of each face in each view; ``weights``: (L, F), > 0
+    where the view may texture the face.  Alternately, each face's consensus is the weighted
+    mean of its views' gained colours, and each view's gain per channel the median over its
+    faces of consensus / colour (faces darker than ``min_level`` in either left out: their
+    ratios are noise); the gains are then divided by their geometric mean over the views, so
+    that the atlas keeps the photos' overall level.  Views with fewer than 20 usable faces
+    keep gain 1; gains are clipped to [0.5, 2].
+    """
+    L = colour.shape[0]
+    c = colour.astype(np.float64)
+    w = np.asarray(weights, np.float64)
+    gains = np.ones((L, 3))
+    shared = (w > 0).sum(axis=0) >= 2  # faces seen by two views or more
+    for _ in range(iterations):
+        gc = c * gains[:, None, :]
+        wsum = w.sum(axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cons = np.einsum("lf,lfc->fc", w, gc) / wsum[:, None]
+        for lv in range(L):
+            sel = (w[lv] > 0) & shared
+            for k in range(3):
+                a, b = cons[sel, k], c[lv, sel, k]
+                ok = (a >= min_level) & (b >= min_level)
+                if ok.sum() >= 20:
+                    gains[lv, k] = np.median(a[ok] / b[ok])
+        gains = np.clip(gains, 0.5, 2.0)
+        gains /= np.exp(np.log(gains).mean(axis=0, keepdims=True))
+    return gains
+
+
+def fill_unseen_colours(
+    face_colour: np.ndarray, seen: np.ndarray, pairs: np.ndarray, max_rings: int = 1000
+) -> tuple[np.ndarray, np.ndarray]:
+    """Colours for the faces no view sees, grown in from their seen neighbours (step 8).
+
+    ``face_colour``: (F, 3) colour of every seen face; ``seen``: (F,) bool; ``pairs``: (E, 2)
+    faces sharing an edge.  Ring by ring, every unseen face next to a coloured face takes the
+    mean colour of its coloured neighbours, until no face is added.  Returns ``(colour (F, 3)
+    float64, filled (F,) bool)``: ``filled`` marks the unseen faces that got a colour (those
+    in components without any seen face get none).
+    """
+    col = np.asarray(face_colour, np.float64).copy()
+    have = np.asarray(seen, bool).copy()
+    filled = np.zeros(len(have), bool)
+    a, b = pairs[:, 0], pairs[:, 1]
+    nF = len(have)
+    for _ in range(max_rings):
+        src = np.concatenate([a, b])
+        dst = np.concatenate([b, a])
+        m = have[src] & ~have[dst]
+        if not m.any():
+            break
+        cnt = np.bincount(dst[m], minlength=nF).astype(np.float64)
+        new = cnt > 0
+        for k in range(3):
+            col[new, k] = np.bincount(dst[m], col[src[m], k], nF)[new] / cnt[new]
+        have |= new
+        filled |= new
+    return col, filled
+
+
+def append_colour_blocks(
+    atlas: np.ndarray, corner_px: np.ndarray, faces: np.ndarray, colours: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The atlas grown by rows of 4 x 4 texel blocks, one per distinct colour of ``colours``
+    (n, 3), and the ``faces`` (n,) pointed at the centre of their colour's block (a flat
+    colour per face)."""
+    if len(faces) == 0:
+        return atlas, corner_px
+    c8 = np.clip(np.rint(np.asarray(colours, np.float64)), 0, 255).astype(np.uint8)
+    uniq, inv = np.unique(c8, axis=0, return_inverse=True)
+    H, W = atlas.shape[:2]
+    per_row = max(W // 4, 1)
+    rows = -(-len(uniq) // per_row)
+    extra = np.zeros((4 * rows, W, 3), np.uint8)
+    bx = (np.arange(len(uniq)) % per_row) * 4
+    by = (np.arange(len(uniq)) // per_row) * 4
+    for k in range(len(uniq)):
+        extra[by[k] : by[k] + 4, bx[k] : bx[k] + 4] = uniq[k]
+    out = np.concatenate([atlas, extra])
+    cp = np.asarray(corner_px).copy()
+    inv = np.asarray(inv).reshape(-1)
+    cp[faces, :, 0] = (bx[inv] + 1.5)[:, None]
+    cp[faces, :, 1] = (H + by[inv] + 1.5)[:, None]
+    return out, cp

@@ -69,22 +69,42 @@ trimesh writes the glTF file.
    face are those of its image point.  The image content around each patch (not a neighbour
    patch) is what bilinear lookups and mip-maps at a patch border see.  Faces no view sees
    point at a small block of ``empty_color``.
-6. Seam levelling (``seam_levelling``): one RGB offset ``g_p`` per patch minimising
+6. Seam levelling (``seam_levelling``, with ``blend_views`` 1 only): one RGB offset ``g_p``
+   per patch minimising
    ``sum over seam samples (c_p + g_p - c_q - g_q)^2 + seam_regularization sum_p g_p^2``, the
    samples being the two vertices and the midpoint of every edge between two patches, coloured
    from both patches' views; samples whose colours differ by more than ``seam_max_diff`` are
    misregistrations, not exposure, and are left out.  Sparse normal equations (scipy).
+7. Blending (``blend_views``, default 0: every view allowed for the face; 1: the label's view
+   only, as Waechter et al.): every texel inside a face's atlas triangle is lifted to its
+   surface point and takes the mean of that point's colour in the face's ``blend_views`` best
+   allowed views (steps 1-3), weighted by their data term ``q`` (pixel footprint and
+   sharpness; a view that sees the face at an occlusion edge counts ``edge_penalty`` as
+   much).  The labels still choose which view's pixel grid each patch is sampled on.  With
+   ``exposure_compensation``, each view's colours are first multiplied by per-view RGB gains
+   that bring its face colours to their consensus (medians of ratios, the gains' geometric
+   mean kept at 1).  Why: the MRF's single view per face carries that view's noise, exposure
+   and its share of the pose and geometry errors into the texture, and a held-out view sees
+   them all; the mean over the views averages them out.  On the temple (5 held out,
+   +experiment=temple with mesh.depth/target_faces auto) held-out PSNR rose from 21.5 to
+   22.2 dB by blending, and 0.03 dB more by the gains; blending only the 3 best views gave
+   21.8 dB.
+8. Unseen faces (``fill_unseen``): faces no view sees take, ring by ring over shared edges,
+   the mean colour of their coloured neighbours (a flat colour each, in 4 x 4 blocks added
+   below the atlas); faces in components that no view sees keep ``empty_color``.  They stay
+   unseen (``face_seen``): the held-out PSNR over textured pixels leaves them out, the one over
+   all the mesh's pixels (what a viewer shows) counts their fill.
 
 Limits: a face must be seen whole by a view to take its texture, and atlas positions are
 interpolated linearly over a face, which is exact only for faces small against their depth:
 meshes with large faces (synthetic ground truth) should be split first
-(:func:`~tasks.surface.meshops.split_long_faces`).  Each face takes one view's image, so the
-surface must be as smooth as the geometry is accurate: on a mesh finer than that (noise as
-bumps) every view's image lands on it differently, and a per-vertex average over the views
-(``texture=vertex``) scores a higher held-out PSNR by blurring.  Mesh a noisy cloud at a
-lower Poisson depth and decimate before texturing (benchmarks/texture_mesh_resolution.py: on
-the temple, MRF is 0.3 dB behind vertex colours at depth 9 / 195k faces and 1.0 dB ahead at
-depth 8 / 25k).
+(:func:`~tasks.surface.meshops.split_long_faces`).  The surface must be as smooth as the
+geometry is accurate: on a mesh finer than that (noise as bumps) every view's image lands
+on it differently (blurring the blend; with ``blend_views`` 1, a per-vertex average over
+the views, ``texture=vertex``, scores higher).  Mesh a noisy cloud at a lower Poisson depth
+and decimate before texturing (benchmarks/texture_mesh_resolution.py: on the temple, single
+view MRF was 0.3 dB behind vertex colours at depth 9 / 195k faces and 1.0 dB ahead at depth
+8 / 25k).
 
 ``texture=vertex`` (the simple option): each vertex takes the weighted mean colour of the views
 that see it (same visibility test on the vertex, its normal from the faces; weight
@@ -113,7 +133,16 @@ from tasks.core.geometry import camera_center, check_pose, project_uvz
 from tasks.core.image import undistort_rgb
 from tasks.core.outputs import TextureOutput
 from tasks.core.raycast import RayCaster
-from tasks.surface.atlas import build_atlas, empty_color, label_patches, seam_offsets
+from tasks.surface.atlas import (
+    append_colour_blocks,
+    blend_atlas,
+    build_atlas,
+    empty_color,
+    exposure_gains,
+    fill_unseen_colours,
+    label_patches,
+    seam_offsets,
+)
 from tasks.surface.consistency import photo_consistent
 from tasks.surface.exports import export_textured
 from tasks.surface.labelling import alpha_expansion, data_costs, face_adjacency, seam_edge_count
@@ -150,6 +179,15 @@ DEFAULT_PARAMS: dict = {
     "seam_levelling": True,  # per-patch colour offsets, least squares along the seams
     "seam_regularization": 0.1,  # weight of g_p^2 per patch, in seam samples
     "seam_max_diff": 60.0,  # seam samples differing more (8-bit levels) are left out
+    # texels take the weighted mean of the blend_views best views of their face (step 7;
+    # weight: the data term q); 1: the face's label view only (with seam levelling); 0: all
+    # the views allowed for the face
+    "blend_views": 0,
+    # per-view RGB gains levelling the views' exposure before blending (step 7)
+    "exposure_compensation": True,
+    # faces no view sees take the mean colour of their seen neighbours, grown ring by ring
+    # (step 8); false: empty_color.  They stay unseen (TexturedMesh.face_seen)
+    "fill_unseen": True,
     "empty_color": [128, 128, 128],  # sRGB of faces / vertices no view sees
 }
 
@@ -166,7 +204,7 @@ VERTEX_KEYS = (
     "empty_color",
 )
 
-VERSION = {"mrf": "1", "vertex": "1", "metrics": "1"}
+VERSION = {"mrf": "2", "vertex": "1", "metrics": "1"}
 
 MrfTextureConfig = schema("MrfTextureConfig", "tasks.surface.texture:plan_mrf", DEFAULT_PARAMS)
 VertexTextureConfig = schema(
@@ -246,6 +284,16 @@ def views_from_images(
 # ------------------------------------------------------------------------------------------
 
 
+def blend_weights(quality: np.ndarray, allowed: np.ndarray, k: int) -> np.ndarray:
+    """(L, F) blending weights: the data term ``quality`` where the view is ``allowed`` for
+    the face, kept for the face's ``k`` best such views only (``k`` 0: all of them)."""
+    w = np.where(allowed, quality, 0.0).astype(np.float64)
+    if 0 < k < w.shape[0]:
+        kth = -np.partition(-w, k - 1, axis=0)[k - 1]  # each face's k-th largest weight
+        w = np.where(w >= kth[None, :], w, 0.0)
+    return w
+
+
 def texture_mrf(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -287,13 +335,37 @@ def texture_mrf(
     phases["labelling"] = time.perf_counter() - t
     t = time.perf_counter()
     patches = label_patches(labels, pairs)
+    blend = int(p["blend_views"])
+    if blend < 0:
+        raise InputError(f"texture.blend_views={blend}: must be >= 0 (0: all views)")
     offsets, n_samples = None, 0
-    if p["seam_levelling"]:
+    if p["seam_levelling"] and blend == 1:
         offsets, n_samples = seam_offsets(V, labels, patches, pairs, pair_verts, views, p)
     phases["levelling"] = time.perf_counter() - t
     t = time.perf_counter()
     atlas, corner_px, atlas_info = build_atlas(V, F, labels, patches, views, p, offsets)
     phases["atlas"] = time.perf_counter() - t
+    t = time.perf_counter()
+    blended, gains = 0, None
+    if blend != 1:
+        weights = blend_weights(obs.quality, allowed, blend)
+        if p["exposure_compensation"]:
+            gains = exposure_gains(obs.colour, weights)
+        atlas, blended = blend_atlas(atlas, corner_px, V, F, labels, weights, views, gains)
+    filled = 0
+    if p["fill_unseen"] and (labels < 0).any() and (labels >= 0).any():
+        w = blend_weights(obs.quality, allowed, 0)
+        g = gains if gains is not None else np.ones((len(views), 3))
+        wsum = w.sum(axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            face_colour = np.einsum("lf,lfc->fc", w, obs.colour * g[:, None, :]) / wsum[:, None]
+        colour, fill = fill_unseen_colours(face_colour, labels >= 0, pairs)
+        atlas, corner_px = append_colour_blocks(
+            atlas, corner_px, np.flatnonzero(fill), colour[fill]
+        )
+        filled = int(fill.sum())
+        atlas_info["atlas_height"] = int(atlas.shape[0])
+    phases["blending"] = time.perf_counter() - t
     phases["total"] = time.perf_counter() - t0
     if times is not None:
         times.update(phases)
@@ -319,6 +391,14 @@ def texture_mrf(
     }
     if offsets is not None and len(offsets):
         stats["texture.seam_offset_mean_abs"] = float(np.abs(offsets).mean())
+    if blend != 1:
+        stats["texture.blended_texels"] = blended
+        per_face = (weights > 0).sum(axis=0)[labels >= 0]
+        stats["texture.blend_views_mean"] = float(per_face.mean()) if len(per_face) else 0.0
+    stats["texture.faces_filled"] = filled
+    if gains is not None:
+        stats["texture.exposure_gain_min"] = float(gains.min())
+        stats["texture.exposure_gain_max"] = float(gains.max())
     log.info(
         "texture (mrf): %d faces, %d views, %d patches, %d seam edges, atlas %dx%d in %.1f s",
         len(F),

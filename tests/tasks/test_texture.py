@@ -26,6 +26,7 @@ from tasks.core.artifacts import (
 from tasks.core.geometry import intrinsics, look_at, project_uvz
 from tasks.core.outputs import IngestOutput, MeshOutput, SfmOutput, TextureOutput, ViewsOutput
 from tasks.core.raycast import RayCaster
+from tasks.surface import atlas as atlas_mod
 from tasks.surface import exports, labelling, visibility
 from tasks.surface import texture as tx
 
@@ -198,7 +199,15 @@ def test_frontal_view_wins(quad):
     assert np.all(tm.face_view == 1), np.bincount(tm.face_view + 1)
     assert tm.stats["texture.seam_edges"] == 0 and tm.stats["texture.faces_unseen"] == 0
     # the phases' seconds go to the caller, not into the (cached) result
-    assert set(times) == {"visibility", "outliers", "labelling", "levelling", "atlas", "total"}
+    assert set(times) == {
+        "visibility",
+        "outliers",
+        "labelling",
+        "levelling",
+        "atlas",
+        "blending",
+        "total",
+    }
     assert not any("seconds" in k for k in tm.stats)
 
 
@@ -351,7 +360,8 @@ def test_seam_levelling_removes_an_exposure_step(quad):
     a = view("a", gt, cam([-0.9, 0.0, 3.0], (-0.9, 0, 0)))
     b = view("b", gt, cam([0.9, 0.0, 3.0], (0.9, 0, 0)))
     b.rgb = np.clip(b.rgb.astype(int) + 30, 0, 255).astype(np.uint8)  # brighter exposure
-    p = mrf(smoothness=1.0, outlier_rejection=False)
+    # one view per face (blending would level the step itself)
+    p = mrf(smoothness=1.0, outlier_rejection=False, blend_views=1)
     off = tx.texture_mrf(V, F, [a, b], {**p, "seam_levelling": False})
     on = tx.texture_mrf(V, F, [a, b], {**p, "seam_levelling": True})
     assert off.stats["texture.seam_edges"] > 0
@@ -368,6 +378,91 @@ def test_seam_levelling_removes_an_exposure_step(quad):
     assert steps[0] == pytest.approx(30.0, abs=3.0)
     assert abs(steps[1]) < 3.0, steps
     assert on.stats["texture.seam_offset_mean_abs"] > 5.0
+
+
+def test_blend_atlas_gives_the_weighted_mean_inside_the_faces_only():
+    # one face, its atlas triangle in a 40 x 40 atlas; two views of uniform colour
+    V = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.0, 0.5, 0.0]])
+    F = np.array([[0, 1, 2]])
+    corner_px = np.array([[[5.0, 30.0], [30.0, 30.0], [17.5, 5.0]]], np.float32)
+    atlas = np.full((40, 40, 3), 7, np.uint8)
+    views = [
+        tx.TextureView(name=n, rgb=np.full((H, W, 3), c, np.uint8), K=K, cam_from_world=pose)
+        for n, c, pose in (("a", 100, cam([0.3, 0.0, 3.0])), ("b", 200, cam([-0.3, 0.1, 3.0])))
+    ]
+    weights = np.array([[1.0], [3.0]])
+    out, n = atlas_mod.blend_atlas(atlas, corner_px, V, F, np.array([0]), weights, views)
+    ids = atlas_mod.rasterize_faces(corner_px, np.array([0]), (40, 40))
+    inside = ids == 0
+    assert n == inside.sum() > 200  # the triangle's area is 312 texels
+    assert np.all(out[inside] == 175)  # (1 * 100 + 3 * 200) / 4
+    assert np.all(out[~inside] == 7)
+    gains = np.array([[2.0, 2.0, 2.0], [1.0, 1.0, 1.0]])
+    out, _ = atlas_mod.blend_atlas(atlas, corner_px, V, F, np.array([0]), weights, views, gains)
+    assert np.all(out[inside] == 200)  # (1 * 200 + 3 * 200) / 4
+
+
+def test_blending_the_views_averages_their_noise(quad):
+    V, F, gt = quad
+    rng = np.random.default_rng(3)
+    poses = [cam([0.8, -0.5, 3.0]), cam([-1.2, 0.4, 2.8]), cam([0.2, 1.5, 2.7]), cam([0, 0, 3])]
+    views = []
+    for k, pose in enumerate(poses):
+        v = view(f"v{k}", gt, pose)
+        v.rgb = np.clip(v.rgb + rng.normal(0, 12, v.rgb.shape), 0, 255).astype(np.uint8)
+        views.append(v)
+    held = cam([0.3, 0.2, 3.2])
+    real = photo(gt, held)
+    psnr = {}
+    for k in (1, 0):
+        tm = tx.texture_mrf(V, F, views, mrf(blend_views=k, outlier_rejection=False))
+        rgb, covered, _ = render_textured(tm, K, held, W, H)
+        psnr[k] = compare(rgb, real, covered)["psnr_db"]
+        if k == 0:
+            assert tm.stats["texture.blend_views_mean"] > 3.5
+    # four views' independent noise averaged: about 10 log10(4) = 6 dB less noise power
+    assert psnr[0] > psnr[1] + 3.0, psnr
+
+
+def test_exposure_gains_level_a_darker_view(quad):
+    V, F, gt = quad
+    poses = [cam([0.8, -0.5, 3.0]), cam([-1.2, 0.4, 2.8]), cam([0.2, 1.5, 2.7])]
+    views = [view(f"v{k}", gt, pose) for k, pose in enumerate(poses)]
+    views[1].rgb = np.clip(views[1].rgb * 0.8, 0, 255).astype(np.uint8)  # a shorter exposure
+    obs = visibility.observe_faces(V, F, views, mrf())
+    g = atlas_mod.exposure_gains(obs.colour, obs.quality * obs.visible)
+    ratio = g[1] / g[0]
+    assert np.allclose(ratio, 1.25, rtol=0.03), g
+    assert np.allclose(g[0], g[2], rtol=0.02)
+    assert np.allclose(np.exp(np.log(g).mean(axis=0)), 1.0)  # the photos' level is kept
+
+
+def test_fill_unseen_colours_grows_from_the_seen_neighbours():
+    # a chain of faces 0-1-2-3-4 and a lone pair 5-6 no view sees
+    pairs = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [5, 6]])
+    seen = np.array([True, False, False, False, True, False, False])
+    colour = np.zeros((7, 3))
+    colour[4] = 90.0
+    col, filled = atlas_mod.fill_unseen_colours(colour, seen, pairs)
+    assert filled.tolist() == [False, True, True, True, False, False, False]
+    assert col[1].tolist() == [0, 0, 0] and col[3].tolist() == [90, 90, 90]
+    assert col[2].tolist() == [45, 45, 45]  # reached from both sides in the second ring
+
+
+def test_faces_next_to_seen_ones_are_filled_and_stay_unseen(quad):
+    V, F, gt = quad
+    # a view close to the left part of the quad: the faces out of its image are not seen
+    v = view("left", gt, cam([-0.6, 0.0, 1.2], (-0.6, 0.0, 0.0)))
+    on = tx.texture_mrf(V, F, [v], mrf(empty_color=[255, 0, 255]))
+    off = tx.texture_mrf(V, F, [v], mrf(empty_color=[255, 0, 255], fill_unseen=False))
+    unseen = ~on.face_seen
+    assert unseen.sum() > 20 and np.array_equal(on.face_seen, off.face_seen)
+    assert on.stats["texture.faces_filled"] == unseen.sum()
+    xy = on.corner_px[unseen].mean(axis=1)
+    filled = visibility.bilinear(on.atlas, xy[:, 0], xy[:, 1])
+    assert not np.any(np.all(np.rint(filled) == [255, 0, 255], axis=1))
+    xy = off.corner_px[unseen].mean(axis=1)
+    assert np.all(visibility.bilinear(off.atlas, xy[:, 0], xy[:, 1]) == [255, 0, 255])
 
 
 def test_atlas_fits_the_max_size_by_scaling(quad):
