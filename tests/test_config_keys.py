@@ -135,6 +135,7 @@ ALTERNATIVES = {
     "measure.known_distance": {"a": [0, 0, 0], "b": [1, 0, 0], "metres": 0.5},
     "measure.known_object": {"name_or_index": 0, "dimension": "length", "metres": 0.3},
     "texture.empty_color": [0, 0, 0],
+    "sfm.given_poses": "align",
 }
 TOGETHER = {"dataset.intrinsics"}
 # Not a key ingredient by design: the data folder (its files' contents are; moving it keeps

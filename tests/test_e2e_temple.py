@@ -1,11 +1,14 @@
 """End to end on real photos: the Middlebury temple ring with its known (metric) cameras.
 
-One chain, ``+experiment=temple``: 5 of the 47 views held out, plane-sweep depth maps of the
-other 42 inside the README's bounding box, fusion, Poisson (octree depth 8, decimated to 25k
-faces), measurement in metres, MRF texture, and the held-out views rendered and compared with
-their photos; then the texture alone varied (``texture=vertex``, ``texture.smoothness=0``),
-which recomputes only the texture and the held-out comparison.  Why depth 8 and 25k faces:
-conf/experiment/temple.yaml and benchmarks/texture_mesh_resolution.py.
+One chain, ``+experiment=temple`` (the photos preset with the data set's bounding box): 5 of
+the 47 views held out, plane-sweep depth maps of the other 42 inside the README's box,
+fusion, Poisson at the depth and face count chosen from the cloud, measurement in metres,
+blended MRF texture, and the held-out views rendered and compared with their photos; then
+the texture alone varied (``texture=vertex``, ``texture.smoothness=0``), which recomputes
+only the texture and the held-out comparison.  And the photos preset as a user would run it
+on the folder (``+experiment=photos dataset.path=... views.holdout=5``, the region of
+interest found from the cameras, SfM moved onto the given cameras): issue 13's held-out
+figure.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import time
 import numpy as np
 import pytest
 
-from tests.conftest import cli, manifest, metrics, needs_data, shared_cache
+from tests.conftest import DATA, cli, manifest, metrics, needs_data, shared_cache
 from tests.tasks.test_fuse import TEMPLE_BOX, _temple_cloud
 
 pytestmark = [pytest.mark.slow, needs_data("temple_ring")]
@@ -86,3 +89,30 @@ def test_mrf_beats_vertex_colours_and_smoothness_shortens_seams(temple):
     assert mrf["texture.seam_edges"] < 0.5 * flat["texture.seam_edges"]
     assert mrf["heldout.psnr"] >= flat["heldout.psnr"] - 0.3
     assert mrf["heldout.psnr_mesh"] >= flat["heldout.psnr_mesh"] - 0.3
+
+
+def test_photos_preset_on_the_temple_folder_reaches_23_db_held_out(temple):
+    tmp, cache, _ = temple
+    run_dir = tmp / "photos"
+    cli(
+        "+experiment=photos",
+        f"dataset.path={DATA / 'temple_ring'}",
+        "views.holdout=5",
+        f"hydra.run.dir={run_dir}",
+        f"cache.root={cache}",
+        timeout=2400,
+    )
+    m = metrics(run_dir)
+    print(
+        f"\nphotos preset, temple, 5 held out: {m['heldout.psnr_mesh']:.2f} dB over the mesh's "
+        f"pixels (SSIM {m['heldout.ssim_mesh']:.3f}, coverage {m['heldout.mesh_coverage']:.3f});"
+        f" textured pixels {m['heldout.psnr']:.2f} dB; {m['mesh.faces']:.0f} faces"
+    )
+    assert m["heldout.views"] == 5 and m["sfm.registered_views"] == 47
+    # issue 13: at least 23.0 dB over the mesh's pixels (machines differ by about 0.15 dB)
+    assert m["heldout.psnr_mesh"] >= 22.85
+    assert m["heldout.mesh_coverage"] > 0.2
+    # SfM moved onto the given cameras (sfm.given_poses=align): their frame, metres
+    assert m["sfm.camera_center_rmse_rel"] < 0.01
+    meas = json.loads((run_dir / "measurements.json").read_text())
+    assert meas["units"] == "m" and meas["metric"] is True

@@ -1,27 +1,25 @@
 # @package _global_
-# The Middlebury templeRing (47 photos, its calibrated metric cameras) through the whole
-# pipeline: 5 views held out, plane-sweep depth maps of the other 42 inside the README's
-# bounding box, fusion, screened Poisson, the temple measured in metres, MRF texture, and the
-# held-out views rendered and compared with their photos:
+# The Middlebury templeRing (47 photos, its calibrated metric cameras) through the photos
+# preset (+experiment=photos: the cameras beside the photos used, automatic Poisson depth and
+# face count, blended MRF texture), with the data set's bounding box as the region of
+# interest: 5 views held out, plane-sweep depth maps of the other 42 inside the README's box,
+# fusion, screened Poisson, the temple measured in metres, the texture, and the held-out views
+# rendered and compared with their photos:
 #   python -m pipeline +experiment=temple
+# The same without the box (the region of interest found from the cameras):
+#   python -m pipeline +experiment=photos dataset.path=../shared/data/temple_ring views.holdout=5
 # SfM points and dense cloud only: +experiment=temple_known_poses
 defaults:
-  - temple_known_poses
-  - override /mesh: poisson
-  - override /measure: default
-  - override /texture: mrf
-  - override /evaluate: heldout
-
-views:
-  holdout: 5
-
-# Poisson octree depth 8 (0.7 mm cells) and 25k faces: the fused cloud of these 640 x 480
-# depth maps is noisier than depth 9 resolves, and a finer mesh carries that noise as bumps
-# through which each view's texture lands differently (benchmarks/texture_mesh_resolution.py:
-# MRF held-out PSNR 18.0 dB at depth 9 / 200k faces, 21.6 dB at depth 8 / 25k); extents stay
-# within 2.2 % of the README box, and the mesh closes, so the volume is measured
-mesh:
-  depth: 8
-  target_faces: 25000
+  - photos
 
 experiment: temple
+dataset:
+  path: ../shared/data/temple_ring
+  poses: auto          # templeR_par.txt
+  poses_metric: true
+  # the tight bounding box from the data set's README.txt
+  roi_min: [-0.023121, -0.038009, -0.091940]
+  roi_max: [0.078626, 0.121636, -0.017395]
+views:
+  roi: dataset
+  holdout: 5

@@ -6,6 +6,7 @@ numbers (run with ``-s`` to see them).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from pathlib import Path
@@ -750,3 +751,66 @@ def test_sceaux_castle_fixed_calibration(tmp_path):
     ct.write_colmap_text(model, tmp_path / "sparse")
     back = ct.read_colmap_text_model(tmp_path / "sparse")
     np.testing.assert_allclose(back[images[0].name][0], K, atol=1e-6)
+
+
+def test_align_to_given_poses_moves_the_model_onto_them_keeping_every_projection():
+    rng = np.random.default_rng(5)
+    K = intrinsics(500.0, 500.0, 319.5, 239.5)
+    n = 6
+    eyes = [(3 * np.cos(a), 0.5 * np.sin(3 * a), 3 * np.sin(a)) for a in np.linspace(0, 5, n)]
+    given = np.stack([look_at(e, (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0)) for e in eyes])
+    X_world = rng.uniform(-0.5, 0.5, (50, 3))
+    # the SfM frame: x_sfm = (R0^T (x_world - t0)) / s0, any similarity
+    s0, t0 = 0.37, np.array([0.2, -1.0, 4.0])
+    R0, _ = cv2.Rodrigues(np.array([0.3, -1.1, 0.4]))
+    X_sfm = (X_world - t0) @ R0 / s0
+    sfm_poses = given.copy()
+    sfm_poses[:, :, :3] = given[:, :, :3] @ R0
+    sfm_poses[:, :, 3] = (given[:, :, 3] + np.einsum("nij,j->ni", given[:, :, :3], t0)) / s0
+    noise = rng.normal(0, 1e-3, (n, 3))
+    sfm_poses[:, :, 3] += noise / s0  # the mapper's poses differ a little from the given ones
+    reg = np.ones(n, bool)
+    reg[2] = False
+    sfm_poses[2] = np.nan
+    names = [f"v{i}" for i in range(n)]
+    model = SparseModel(
+        names=names,
+        width=[640] * n,
+        height=[480] * n,
+        registered=reg,
+        K=np.repeat(K[None], n, 0),
+        cam_from_world=sfm_poses,
+        points_xyz=X_sfm,
+        notes=["mapped"],
+    )
+    meta = DatasetMeta(
+        names=names,
+        width=[640] * n,
+        height=[480] * n,
+        camera_group=["a"] * n,
+        K=np.repeat(K[None], n, 0),
+        cam_from_world=given,
+        poses_known=True,
+        metric=True,
+    )
+    out = sfm.align_to_given_poses(model, meta)
+    assert out.metric and not model.metric and out.notes[0] == "mapped"
+    assert "aligned to the given poses of 5 views" in out.notes[-1]
+    np.testing.assert_allclose(out.points_xyz, X_world, atol=5e-3)
+    c_out = camera_center(out.cam_from_world[reg])
+    np.testing.assert_allclose(c_out, camera_center(given[reg]), atol=5e-3)
+    assert np.isnan(out.cam_from_world[2]).all()
+    for i in np.flatnonzero(reg):  # every point projects where it did, in every view
+        before, z0 = project(K, sfm_poses[i], X_sfm)
+        after, z1 = project(K, out.cam_from_world[i], out.points_xyz)
+        np.testing.assert_allclose(after, before, atol=1e-6)
+        np.testing.assert_allclose(z1, s0 * z0, rtol=0.01)  # depths in the given units
+    # too few given poses among the registered views: unchanged, with a note
+    few = dataclasses.replace(model, registered=np.array([1, 1, 0, 0, 0, 0], bool), notes=[])
+    kept = sfm.align_to_given_poses(few, meta)
+    assert kept.points_xyz is few.points_xyz and "not aligned" in kept.notes[-1]
+
+
+def test_given_poses_value_is_checked():
+    with pytest.raises(InputError, match="sfm.given_poses='yes': give ignore or align"):
+        sfm._given_poses_mode("yes")
