@@ -87,7 +87,7 @@ import numpy as np
 from pipeline.artifacts import Artifact, InputError, Metrics, empty
 from tasks.core.artifacts import DatasetMeta, ImageArtifact, SparseModel
 from tasks.core.evaluation import model_to_world_similarity
-from tasks.core.marker import aruco_dictionary
+from tasks.core.marker import aruco_dictionary, charuco_board
 
 log = logging.getLogger(__name__)
 
@@ -225,15 +225,13 @@ def check_params(p) -> None:
 def make_board(p):
     """``(description, board or None, dictionary)`` of the marker values ``p``: an OpenCV
     ``CharucoBoard`` when ``marker_square_m > 0``, else None (separate markers)."""
-    import cv2
-
     check_board(p)
     bits, square = int(p["marker_bits"]), float(p["marker_square_m"])
     if square > 0:
         sx, sy = int(p["marker_squares_x"]), int(p["marker_squares_y"])
-        name, dictionary = aruco_dictionary(bits, sx * sy // 2)
-        board = cv2.aruco.CharucoBoard((sx, sy), square, float(p["marker_length_m"]), dictionary)
-        board.setLegacyPattern(bool(p["marker_legacy"]))
+        name, board, dictionary = charuco_board(
+            sx, sy, square, float(p["marker_length_m"]), bits, bool(p["marker_legacy"])
+        )
         desc = {
             "kind": "charuco",
             "dictionary": name,

@@ -17,3 +17,25 @@ def aruco_dictionary(bits: int, n_ids: int):
             name = f"DICT_{bits}X{bits}_{size}"
             return name, cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
     raise InputError(f"marker: a board of {n_ids} markers needs more than 1000 ids")
+
+
+def charuco_board(
+    squares_x: int,
+    squares_y: int,
+    square_m: float,
+    marker_m: float,
+    bits: int,
+    legacy: bool = False,
+):
+    """``(dictionary name, CharucoBoard, dictionary)``: OpenCV's ChArUco board of
+    ``squares_x`` x ``squares_y`` chessboard squares of side ``square_m`` with ArUco markers
+    of side ``marker_m`` (metres) from the smallest ``bits`` x ``bits`` dictionary holding its
+    markers (:func:`aruco_dictionary`); ``legacy``: OpenCV's pattern before 4.6 (a marker in
+    the top-left square)."""
+    import cv2
+
+    sx, sy = int(squares_x), int(squares_y)
+    name, dictionary = aruco_dictionary(int(bits), sx * sy // 2)
+    board = cv2.aruco.CharucoBoard((sx, sy), float(square_m), float(marker_m), dictionary)
+    board.setLegacyPattern(bool(legacy))
+    return name, board, dictionary

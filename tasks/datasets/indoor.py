@@ -92,7 +92,7 @@ from pipeline.artifacts import empty as _empty
 from pipeline.taskdef import defaults, schema, task
 from tasks.core.artifacts import DatasetMeta, RenderedView
 from tasks.core.geometry import intrinsics, look_at
-from tasks.core.marker import aruco_dictionary
+from tasks.core.marker import charuco_board
 from tasks.core.outputs import DatasetOutput, ViewInput
 from tasks.datasets.render import RENDER_KEYS, check_render_params, render_view, scale_k
 
@@ -666,11 +666,14 @@ def _make_textures(size: int, seed: int) -> np.ndarray:
 
 
 def _charuco_board(m: dict):
-    import cv2
-
-    sx, sy = m["marker_squares_x"], m["marker_squares_y"]
-    name, dictionary = aruco_dictionary(m["marker_bits"], sx * sy // 2)
-    board = cv2.aruco.CharucoBoard((sx, sy), m["marker_square_m"], m["marker_length_m"], dictionary)
+    """``(dictionary name, board)`` of the table marker's values ``m``."""
+    name, board, _ = charuco_board(
+        m["marker_squares_x"],
+        m["marker_squares_y"],
+        m["marker_square_m"],
+        m["marker_length_m"],
+        m["marker_bits"],
+    )
     return name, board
 
 
@@ -723,7 +726,7 @@ def _paint_marker(texture: np.ndarray, marker: TableMarker) -> np.ndarray:
     """
     import cv2
 
-    from tasks.datasets.render import _SRGB_TO_LINEAR, _linear_to_srgb_u8
+    from tasks.datasets.render import SRGB_TO_LINEAR, linear_to_srgb_u8
 
     b = marker.board
     board = cv2.aruco.CharucoBoard(
@@ -768,8 +771,8 @@ def _paint_marker(texture: np.ndarray, marker: TableMarker) -> np.ndarray:
     share = (cover / (k * k))[..., None]
     refl = (refl / np.maximum(cover, 1))[..., None]
     out = np.array(texture, copy=True)
-    lin = _SRGB_TO_LINEAR[out[r0:r1, c0:c1]].astype(np.float64)
-    out[r0:r1, c0:c1] = _linear_to_srgb_u8(lin * (1.0 - share) + refl * share)
+    lin = SRGB_TO_LINEAR[out[r0:r1, c0:c1]].astype(np.float64)
+    out[r0:r1, c0:c1] = linear_to_srgb_u8(lin * (1.0 - share) + refl * share)
     return out
 
 

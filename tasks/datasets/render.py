@@ -71,12 +71,14 @@ def scale_k(K: np.ndarray, s: float) -> np.ndarray:
     return out
 
 
-_SRGB_TO_LINEAR = np.where(
+SRGB_TO_LINEAR = np.where(
     (x := np.arange(256) / 255.0) <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4
 ).astype(np.float32)
 
 
-def _linear_to_srgb_u8(lin: np.ndarray) -> np.ndarray:
+def linear_to_srgb_u8(lin: np.ndarray) -> np.ndarray:
+    """Linear intensities (clipped to [0, 1]) to 8-bit sRGB; ``SRGB_TO_LINEAR[v]`` is the
+    inverse (a 256-entry table)."""
     lin = np.clip(lin, 0.0, 1.0)
     srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(lin, 1 / 2.4) - 0.055)
     return np.round(srgb * 255.0).astype(np.uint8)
@@ -133,7 +135,7 @@ class _Renderer:
         )
         atlas = np.zeros((n_tex * size, size + size // 2, 3), np.uint16)
         for t in range(n_tex):
-            level = _SRGB_TO_LINEAR[tex[t]]
+            level = SRGB_TO_LINEAR[tex[t]]
             for lv in range(self.n_levels):
                 s = size >> lv
                 if lv:
@@ -282,7 +284,7 @@ class _Renderer:
         img = rad.reshape(height * ss, width * ss, 3)
         if ss > 1:
             img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
-        return _linear_to_srgb_u8(img)
+        return linear_to_srgb_u8(img)
 
 
 def _o3d():
