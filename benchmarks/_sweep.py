@@ -15,7 +15,15 @@ def run_pipeline_sweep(overrides: list[str]) -> float:
 
     Prints the command; on failure prints the end of its output and exits.
     """
-    cmd = [sys.executable, "-m", "pipeline", "-m", *overrides]
+    return run_pipeline(["-m", *overrides])
+
+
+def run_pipeline(args: list[str]) -> float:
+    """Run ``python -m pipeline ARGS`` from the repository root; its wall seconds.
+
+    Prints the command; on failure prints the end of its output and exits.
+    """
+    cmd = [sys.executable, "-m", "pipeline", *args]
     print("$", " ".join(cmd[1:]), flush=True)
     t0 = time.perf_counter()
     proc = subprocess.run(
@@ -23,5 +31,5 @@ def run_pipeline_sweep(overrides: list[str]) -> float:
     )
     if proc.returncode != 0:
         print(proc.stdout[-4000:])
-        raise SystemExit(f"the sweep failed ({proc.returncode})")
+        raise SystemExit(f"the run failed ({proc.returncode})")
     return time.perf_counter() - t0
