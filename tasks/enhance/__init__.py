@@ -1,0 +1,1 @@
+"""What a depth map makes possible on a photo: haze removal, depth of field, refocusing."""
