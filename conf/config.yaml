@@ -15,6 +15,7 @@ defaults:
   - measure: null        # default: objects, dimensions, area, volume (measurements.json)
   - texture: null        # mrf (texture atlas by MRF view selection) | vertex (vertex colours)
   - evaluate: null       # heldout: render the textured mesh at held-out views, PSNR/SSIM
+  - terrain: null        # dem: absolute depth of outdoor photos from an elevation model
   - cluster: threads     # threads | processes | distributed
   - _self_
 

@@ -43,6 +43,19 @@ BASES = {
     "indoor_bpa": ["+experiment=indoor", *SMALL_INDOOR, "mesh=bpa"],
     "indoor_vertex": ["+experiment=indoor", *SMALL_INDOOR, "texture=vertex"],
     "temple": ["+experiment=temple", "dataset.limit=10", "views.holdout=1"],
+    "temple_known": [
+        "+experiment=temple",
+        "dataset.limit=10",
+        "views.holdout=1",
+        "sfm=known_poses",
+    ],
+    "outdoor": [
+        "+experiment=outdoor",
+        "dataset.width=160",
+        "dataset.height=120",
+        "dataset.aperture_samples=4",
+        "terrain.trials=2",
+    ],
     "redwood": ["+experiment=redwood_tsdf"],
     "indoor_tsdf": ["dataset=indoor", "~sfm", "fuse=tsdf"],
     "middlebury": [
@@ -59,7 +72,7 @@ OPTION_BASE = {
     ("dataset", "stereo"): "middlebury",
     ("ingest", "default"): "indoor",
     ("sfm", "colmap"): "indoor",
-    ("sfm", "known_poses"): "temple",
+    ("sfm", "known_poses"): "temple_known",
     ("views", "default"): "indoor",
     ("densify", "planesweep"): "indoor",
     ("densify", "pmvs"): "indoor_pmvs",
@@ -75,9 +88,12 @@ OPTION_BASE = {
     ("texture", "mrf"): "indoor",
     ("texture", "vertex"): "indoor_vertex",
     ("evaluate", "heldout"): "indoor",
+    ("dataset", "outdoor"): "outdoor",
+    ("terrain", "dem"): "outdoor",
 }
 NEEDS_DATA = {
     "temple": "temple_ring",
+    "temple_known": "temple_ring",
     "redwood": "redwood_rgbd5",
     "middlebury": "middlebury_stereo",
 }
@@ -136,6 +152,7 @@ ALTERNATIVES = {
     "measure.known_object": {"name_or_index": 0, "dimension": "length", "metres": 0.3},
     "texture.empty_color": [0, 0, 0],
     "sfm.given_poses": "align",
+    "dataset.airlight": [0.7, 0.75, 0.8],
 }
 TOGETHER = {"dataset.intrinsics"}
 # Not a key ingredient by design: the data folder (its files' contents are; moving it keeps

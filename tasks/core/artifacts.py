@@ -335,3 +335,20 @@ class Matches(Artifact, stored_as="matches"):
     def pair(self, p: int) -> np.ndarray:
         """(m, 2) uint32 inlier matches of pair ``p``."""
         return self.inliers[self.offsets[p] : self.offsets[p + 1]]
+
+
+@dataclass
+class TerrainModel(Artifact, stored_as="terrain_model"):
+    """An elevation model on a square north-up grid (terrain frame of
+    :func:`tasks.core.geometry.cam_from_ypr`: x east, y north, z up, metres).
+
+    Cell ``(row, col)`` has its centre at ``x = origin_xy[0] + col * spacing_m``,
+    ``y = origin_xy[1] - row * spacing_m`` (row 0 is the northern edge) and height
+    ``height_m[row, col]`` (NaN: no data, e.g. the sea in a GSI tile).
+    """
+
+    height_m: np.ndarray = _empty(0, 0)  # (H, W) float64 metres, NaN where unknown
+    spacing_m: float = 1.0  # ground distance between neighbouring cells
+    origin_xy: list = field(default_factory=lambda: [0.0, 0.0])  # centre of cell (0, 0)
+    colour: np.ndarray = _empty(0, 0, 3, dtype=np.uint8)  # (H', W', 3) sRGB orthophoto or empty
+    source: str = ""  # what it was read or made from (never a path)

@@ -109,6 +109,44 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return compose(R, -R @ eye)
 
 
+def cam_from_ypr(position, yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """``cam_from_world`` of a camera at ``position`` in a terrain frame (x east, y north,
+    z up; metres) with a compass orientation, angles in radians:
+
+    * ``yaw``: heading of the optical axis, clockwise from north (pi / 2: looking east);
+    * ``pitch``: elevation of the optical axis above the horizon (positive: looking up);
+    * ``roll``: turn about the optical axis, positive clockwise as the photographer sees it
+      from behind the camera (the image's right side goes down, its horizon tilts up to the
+      right).
+
+    All zero: looking north, image x east, image y down.
+    """
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    forward = np.array([sy * cp, cy * cp, sp])
+    right0 = np.array([cy, -sy, 0.0])
+    up0 = np.cross(right0, forward)
+    cr, sr = np.cos(roll), np.sin(roll)
+    right = cr * right0 - sr * up0
+    up = sr * right0 + cr * up0
+    R = np.stack([right, -up, forward])
+    return compose(R, -R @ np.asarray(position, np.float64))
+
+
+def ypr_from_cam(cam_from_world: np.ndarray) -> tuple[float, float, float]:
+    """``(yaw, pitch, roll)`` in radians of a pose in the terrain frame (inverse of
+    :func:`cam_from_ypr` for pitch within (-pi / 2, pi / 2))."""
+    R = check_pose(cam_from_world)[:, :3]
+    right, down, forward = R
+    yaw = float(np.arctan2(forward[0], forward[1]))
+    pitch = float(np.arcsin(np.clip(forward[2], -1.0, 1.0)))
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    right0 = np.array([cy, -sy, 0.0])
+    up0 = np.cross(right0, forward)
+    roll = float(np.arctan2(-(right @ up0), right @ right0))
+    return yaw, pitch, roll
+
+
 def transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a (3, 4) pose to (N, 3) points."""
     pose = check_pose(pose)

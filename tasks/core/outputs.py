@@ -49,6 +49,7 @@ class DatasetOutput:
     # The file name the known intrinsics (DatasetMeta.K) come from ("K.txt", "cameras.txt"),
     # for messages about them; empty when none is given or they come from config values.
     intrinsics_from: str = ""
+    terrain: Node | None = None  # TerrainModel: the scene's elevation model (outdoor scenes)
 
     def depth_sources(self) -> dict[str, Node]:
         """Views with a depth frame: the RGB-D frames, else the synthetic renders (their
@@ -156,3 +157,11 @@ class EvaluateOutput:
 
     views: dict[str, Node]  # HeldoutView by view name
     metrics: Node | None  # Metrics (heldout.*); None: no view held out, nothing evaluated
+
+
+@dataclass(frozen=True)
+class TerrainOutput:
+    """``terrain``: absolute depth of outdoor photos from an elevation model."""
+
+    depth: dict[str, Node]  # TerrainDepth by view name
+    metrics: Node | None = None  # Metrics terrain.* (scenes with ground truth)

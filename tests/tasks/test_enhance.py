@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from pipeline.artifacts import InputError
-from tasks.enhance import haze, lens
+from tasks.core import haze
+from tasks.enhance import lens
 
 # ------------------------------------------------------------------------------------------
 # Scenes

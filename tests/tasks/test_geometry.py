@@ -97,3 +97,31 @@ def test_project_uvz_is_project_up_to_rounding():
     u, v, z2 = geo.project_uvz(K, pose, X)
     np.testing.assert_allclose(np.stack([u, v], axis=1), uv, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(z2, z)
+
+
+def test_compass_orientation_of_a_terrain_camera():
+    eye = np.array([100.0, 200.0, 50.0])
+    north = geo.cam_from_ypr(eye, 0.0, 0.0, 0.0)
+    # looking north (+y): a point north of the camera is on the optical axis
+    uv, z = geo.project(geo.intrinsics(500, 500, 320, 240), north, eye + [[0, 10.0, 0]])
+    assert np.allclose(uv, [[320, 240]]) and np.allclose(z, [10.0])
+    K = geo.intrinsics(500, 500, 320, 240)
+    # east (+x) is right in the image, up (+z) is up (smaller v)
+    ((u_e, v_e),), _ = geo.project(K, north, eye + [[1.0, 10.0, 0.0]])
+    ((u_u, v_u),), _ = geo.project(K, north, eye + [[0.0, 10.0, 1.0]])
+    assert u_e > 320 and np.isclose(v_e, 240) and v_u < 240 and np.isclose(u_u, 320)
+    east = geo.cam_from_ypr(eye, np.pi / 2, 0.0, 0.0)  # yaw clockwise from north
+    assert np.allclose(east[2, :3], [1.0, 0.0, 0.0])
+    up = geo.cam_from_ypr(eye, 0.0, np.radians(30), 0.0)  # pitch: above the horizon
+    assert np.isclose(up[2, 2], np.sin(np.radians(30)))
+    rolled = geo.cam_from_ypr(eye, 0.0, 0.0, np.radians(10))  # clockwise from behind
+    assert rolled[0, 2] < 0  # the image's right side goes down
+    # a horizon point to the right now appears higher in the image (tilts up to the right)
+    ((_, v_r),), _ = geo.project(K, rolled, eye + [[5.0, 100.0, 0.0]])
+    assert v_r < 240
+    for ypr in ((0.3, -0.2, 0.1), (-2.5, 0.4, -0.3), (3.0, 0.0, 0.02)):
+        pose = geo.cam_from_ypr(eye, *ypr)
+        assert np.allclose(geo.ypr_from_cam(pose), ypr)
+        assert np.allclose(geo.camera_center(pose), eye)
+        assert np.allclose(pose[:, :3] @ pose[:, :3].T, np.eye(3))
+        assert np.isclose(np.linalg.det(pose[:, :3]), 1.0)

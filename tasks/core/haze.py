@@ -1,5 +1,7 @@
 """Atmospheric haze: the scattering model, its removal with a depth map, and the dark channel
-prior (He, Sun and Tang 2009) as the baseline that has no depth.
+prior (He, Sun and Tang 2009) as the baseline that has no depth.  Shared: the built-in
+outdoor scene hazes its renders with :func:`add_haze`, the terrain stage scores the prior's
+depth, the enhancement stage removes haze.
 
 Images are float arrays in linear light, (H, W, 3) in [0, 1]; depth maps (H, W) z-depth in
 metres, ``inf`` (or NaN) for the sky.  The model (METHODS.md "Depth from a terrain model"):

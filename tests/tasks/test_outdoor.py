@@ -1,0 +1,96 @@
+"""The built-in outdoor scene and the terrain depth stage (terrain=dem), at 160 x 120."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.taskdef import defaults
+from tasks.core.geometry import cam_from_ypr, camera_center, rotation_angle_deg, ypr_from_cam
+from tasks.core.raycast import RayCaster
+from tasks.core.terrain import terrain_mesh
+from tasks.datasets import outdoor as od
+from tasks.datasets.render import SRGB_TO_LINEAR
+from tasks.dense import terrain as tr
+
+P = defaults(od.OutdoorDatasetConfig, width=160, height=120, aperture_samples=4, dof_views=1)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    dem = od.build_dem(P)
+    sc = od.build_scene(P, dem)
+    views = [od.render_outdoor_view(sc, i, {**P, "index": i}) for i in range(2)]
+    return dem, sc, views
+
+
+def test_given_poses_are_the_true_ones_turned_by_about_sigma(scene):
+    _, sc, _ = scene
+    for given, true in zip(sc.cam_from_world, sc.true_cam_from_world):
+        assert np.allclose(camera_center(given), camera_center(true))
+        err = np.radians(rotation_angle_deg(given[:, :3] @ true[:, :3].T))
+        assert 0.0 < err < 6 * P["pose_sigma_rad"]
+
+
+def test_renders_follow_the_haze_model_and_the_depth(scene):
+    _, sc, views = scene
+    v = views[0]
+    d = v.depth_z_m.astype(np.float64)
+    sky = ~np.isfinite(d)
+    assert 0.1 < sky.mean() < 0.6 and np.isfinite(d).any()
+    # the hazy photo's sky is the airlight itself
+    A = np.asarray(P["airlight"])
+    assert np.allclose(SRGB_TO_LINEAR[v.rgb[sky]].mean(axis=0), A, atol=0.01)
+    # on the ground, I = J t + A (1 - t) with t = exp(-beta d) (pixel centres' depth;
+    # supersampling mixes a little at depth edges, hence the median)
+    J = SRGB_TO_LINEAR[v.rgb_clear].astype(np.float64)
+    hazy = SRGB_TO_LINEAR[v.rgb].astype(np.float64)
+    t = np.exp(-P["haze_beta"] * d[~sky])[:, None]
+    resid = np.abs(hazy[~sky] - (J[~sky] * t + A * (1 - t)))
+    assert np.median(resid) < 0.01
+    # the depth-of-field set: the reference is blurred where the sharp image has detail
+    # away from the focus distance, and only the first dof_views views have it
+    assert views[1].dof_reference.size == 0 and v.dof_reference.shape == v.rgb.shape
+    far = np.isfinite(v.dof_depth_z_m) & (v.dof_depth_z_m > 4 * P["dof_focus_m"])
+    diff = np.abs(v.dof_reference.astype(float) - v.dof_sharp.astype(float)).mean(axis=2)
+    assert diff[far].mean() > 1.0
+
+
+def test_the_model_depth_at_the_true_pose_is_close_to_the_truth(scene):
+    dem, sc, views = scene
+    caster = RayCaster(*terrain_mesh(dem))
+    v = views[0]
+    d = tr.render_depth(caster, v.K, v.cam_from_world, 160, 120)
+    absolute, normalised = tr.e_absr(d, v.depth_z_m)
+    # what the model lacks (relief finer than 30 m, trees, buildings), nothing else
+    assert absolute < 0.1 and normalised < 0.1
+    truth_sky = ~np.isfinite(v.depth_z_m)
+    assert (tr.sky_mask(v.rgb) == truth_sky).mean() > 0.97
+
+
+def test_orientation_refinement_corrects_the_pitch(scene):
+    # (yaw and roll are only weakly pinned by this scene's smooth skyline: not asserted,
+    # the open part of issue 16)
+    dem, sc, _ = scene
+    p320 = {**P, "width": 320, "height": 240, "dof_views": 0, "index": 1}
+    sc320 = od.build_scene(p320, dem)
+    v = od.render_outdoor_view(sc320, 1, p320)
+    caster = RayCaster(*terrain_mesh(dem))
+    T = np.asarray(v.cam_from_world)
+    ypr = np.array(ypr_from_cam(T))
+    p = defaults(tr.TerrainConfig)
+    given = cam_from_ypr(camera_center(T), ypr[0], ypr[1] + 0.012, ypr[2])
+    d = tr.render_depth(caster, v.K, given, 320, 240)
+    pose, cost = tr.refine_orientation(d, v.K, given, v.rgb, p)
+    err = np.array(ypr_from_cam(pose)) - ypr
+    assert cost[1] < cost[0]
+    assert abs(err[1]) < 0.003, err  # from 0.012
+
+
+def test_e_absr_by_hand():
+    truth = np.array([[10.0, 20.0], [np.inf, 40.0]])
+    depth = np.array([[11.0, 18.0], [5.0, np.inf]])  # inf counts as the largest finite: 18
+    absolute, normalised = tr.e_absr(depth, truth)
+    assert absolute == pytest.approx((0.1 + 0.1 + 22 / 40) / 3)
+    dn, tn = np.array([11, 18, 18]) / 18, np.array([10, 20, 40]) / 40
+    assert normalised == pytest.approx(np.mean(np.abs(dn - tn) / tn))
