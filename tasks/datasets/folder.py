@@ -317,6 +317,10 @@ def plan_folder(cfg: dict, g) -> DatasetOutput:
     """One ``dataset.folder`` metadata task; the views are the image files (ingest reads them)."""
     folder = Path(cfg["path"]).expanduser().resolve()
     images = list_images(folder, cfg["extensions"])
+    sub = folder / "images"
+    if not images and sub.is_dir():  # COLMAP's layout: the photos in images/, the rest beside
+        images = list_images(sub, cfg["extensions"])
+        log.info("dataset.path=%s: the photos are in its images/ folder (%d)", folder, len(images))
     if cfg["limit"]:
         images = images[: int(cfg["limit"])]
     if len(images) < 3:

@@ -24,7 +24,7 @@ from pipeline.artifacts import InputError
 log = logging.getLogger(__name__)
 
 
-IGNORED_NAMES = {"thumbs.db", ".ds_store", "desktop.ini"}
+IGNORED_NAMES = {"thumbs.db", ".ds_store", "desktop.ini", "license", "license.md", "readme"}
 
 
 def list_images(folder: str | Path, extensions: list[str]) -> list[Path]:

@@ -180,6 +180,19 @@ def test_folder_and_ingest_plans(tmp_path):
     assert meta.names == ["v0", "v1", "v2"] and meta.source == "folder of 3 images"
 
 
+def test_photos_in_an_images_subfolder_as_colmap_lays_them_out(tmp_path, caplog):
+    data = tmp_path / "set"
+    data.mkdir()
+    (data / "LICENSE").write_text("CC BY 4.0")
+    photos = _folder(data)
+    photos.rename(data / "images")
+    with caplog.at_level(logging.WARNING):
+        ds, ing = _plan(data, tmp_path)
+    assert list(ds.views) == ["v0", "v1", "v2"]
+    assert ds.views["v0"].path == str(data / "images" / "v0.jpg")
+    assert not [r for r in caplog.records if "LICENSE" in r.getMessage()]  # not "not an image"
+
+
 def test_moving_the_folder_keeps_every_key(tmp_path):
     """Only file contents and config values enter the keys, never the folder's path."""
     data = _folder(tmp_path)
