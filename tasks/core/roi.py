@@ -86,6 +86,9 @@ def roi_params(sel: ViewSelection) -> dict:
     }
 
 
+MIN_AXIS_SPREAD_DEG = 15.0  # median angle between two optical axes, for them to converge
+
+
 def auto_roi(
     model: SparseModel,
     used: np.ndarray,
@@ -96,12 +99,17 @@ def auto_roi(
     """A region of interest found from the cameras and the SfM points, for photos without one:
     ``(roi_from_model (3, 4), lo (3,), hi (3,))`` or None when there is too little to go on.
 
-    The part of the scene the cameras look at: SfM points seen by many of the ``used`` views
-    (track length at least the ``min_track_quantile`` quantile of the tracks, and 3); when
-    the optical axes converge (the views turn around something), only those nearer to the
-    axes' point of closest approach than 0.8 times the cameras' median distance to it (what
-    lies behind the object, a wall or the sky, goes).  The box is the ``percentiles`` of
-    those points along their principal axes, grown by ``margin`` of its size on every side;
+    The part of the scene the cameras look at.  When the optical axes converge (the views
+    turn around something: a point of closest approach, and the median angle between two
+    views' axes above :data:`MIN_AXIS_SPREAD_DEG`): the SfM points seen by many of the
+    ``used`` views (track length at least the ``min_track_quantile`` quantile of the tracks,
+    and 3) nearer to the axes' point of closest approach than 0.8 times the cameras' median
+    distance to it (what lies behind the object, a wall or the sky, goes).  When they do not
+    (a walk down a street, a facade filmed sideways): every point seen by 3 views or more,
+    the scene being all that was reconstructed (the long tracks alone are a band of it: on a
+    synthetic street, 13 % of the road fell outside), with percentiles 1 and 99 and a margin
+    of at least 0.2.  The box is the ``percentiles`` of those points along their principal
+    axes, grown by ``margin`` of its size on every side;
     ``roi_from_model`` is the rotation into those axes (scale 1), so the box is tight
     whichever way the model frame is turned.
     """
@@ -114,7 +122,6 @@ def auto_roi(
     seen = used[obs_v]
     track = np.bincount(obs_p[seen], minlength=len(pts))
     need = max(3.0, float(np.quantile(track[track > 0], min_track_quantile)))
-    sel = track >= need
     poses = np.asarray(model.cam_from_world, np.float64)[used]
     centres = np.stack([camera_center(P) for P in poses])
     axes = poses[:, 2, :3]  # optical axes in the model frame (third row of R)
@@ -125,12 +132,21 @@ def auto_roi(
         A += M
         b += M @ c
     w = np.linalg.eigvalsh(A)
-    if w[0] > 0.05 * w[-1]:  # the axes converge: a point of closest approach exists
+    pair = np.clip(axes @ axes.T, -1.0, 1.0)[np.triu_indices(len(axes), 1)]
+    spread = float(np.degrees(np.median(np.arccos(pair)))) if len(pair) else 0.0
+    sel = track >= 3
+    # the axes converge: a point of closest approach exists, and the views look at it from
+    # directions apart (most of a street's views look the same way; a few turning at its
+    # end make a point of closest approach of no meaning)
+    if w[0] > 0.05 * w[-1] and spread > MIN_AXIS_SPREAD_DEG:
+        sel = track >= need
         focus = np.linalg.solve(A, b)
         reach = 0.8 * float(np.median(np.linalg.norm(centres - focus, axis=1)))
         near = np.linalg.norm(pts - focus, axis=1) < reach
         if (sel & near).sum() >= 20:
             sel &= near
+    else:  # the whole reconstruction: its own outskirts count too
+        percentiles, margin = (1.0, 99.0), max(margin, 0.2)
     X = pts[sel]
     if len(X) < 20:
         return None

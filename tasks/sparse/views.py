@@ -31,7 +31,7 @@ from tasks.core.outputs import ViewsOutput
 # Kept for modules that import these from here (they live in tasks.core now).
 from tasks.core.view_selection import DEFAULT_PARAMS, select_views
 
-VERSION = {"select": "1"}
+VERSION = {"select": "3"}
 
 DefaultViewsConfig = schema("DefaultViewsConfig", "tasks.sparse.views:plan_views", DEFAULT_PARAMS)
 CONFIGS = {("views", "default"): DefaultViewsConfig}

@@ -343,3 +343,55 @@ def test_auto_roi_boxes_what_the_cameras_look_at_and_not_the_walls_behind():
     assert views.select_views(model, P(), meta_of(model)).roi_min is None  # default: dataset
     with pytest.raises(InputError, match="views.roi"):
         views.select_views(model, P(roi="box"), meta_of(model))
+
+
+def test_auto_roi_of_a_walk_down_a_street_keeps_both_sides():
+    """Cameras that do not converge (a walk along a street, looking ahead): the box holds
+    every point seen by 3 views or more, both house fronts and the road, not a thin band."""
+    import dataclasses
+
+    from tasks.core.geometry import look_at
+
+    cube = ring_model(n=14, radius=2.0, n_points=50)
+    poses = [look_at((x, 0.0, 1.5), (x + 10.0, 0.0, 1.5)) for x in range(10)]
+    # ... and four at the end turning to a doorway, as a walker does (their axes cross the
+    # others': a point of closest approach that means nothing)
+    poses += [look_at((x, 0.0, 1.5), (x + 3.0, 4.0, 1.5)) for x in (8.5, 9.5, 10.0, 11.0)]
+    poses = np.stack(poses)
+    rng = np.random.default_rng(2)
+    n = 3000
+    xs = rng.uniform(4.0, 40.0, n)
+    side = rng.integers(0, 3, n)  # left front, right front, road
+    pts = np.stack(
+        [
+            xs,
+            np.where(side == 0, -4.0, np.where(side == 1, 4.0, rng.uniform(-4, 4, n))),
+            np.where(side == 2, 0.0, rng.uniform(0.0, 7.0, n)),
+        ],
+        1,
+    )
+    obs_v, obs_p, obs_uv = [], [], []
+    for i, pose in enumerate(poses):
+        uv, z = project(K, pose, pts)
+        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480)
+        idx = np.flatnonzero(ok)
+        obs_v.append(np.full(len(idx), i))
+        obs_p.append(idx)
+        obs_uv.append(uv[idx])
+    model = dataclasses.replace(
+        cube,
+        cam_from_world=poses,
+        points_xyz=pts,
+        points_rgb=np.zeros((n, 3), np.uint8),
+        points_error_px=np.zeros(n),
+        obs_view=np.concatenate(obs_v).astype(np.int32),
+        obs_point=np.concatenate(obs_p).astype(np.int32),
+        obs_uv=np.concatenate(obs_uv),
+    )
+    track = np.bincount(model.obs_point, minlength=n)
+    sel = views.select_views(model, P(roi="auto"), meta_of(model))
+    roi = (sel.roi_from_model, np.asarray(sel.roi_min), np.asarray(sel.roi_max))
+    inside = points_in_box(pts, *roi)
+    for s in range(3):
+        seen = (track >= 3) & (side == s)
+        assert seen.sum() > 200 and inside[seen].mean() > 0.9, s
