@@ -16,6 +16,7 @@ defaults:
   - texture: null        # mrf (texture atlas by MRF view selection) | vertex (vertex colours)
   - evaluate: null       # heldout: render the textured mesh at held-out views, PSNR/SSIM
   - terrain: null        # dem: absolute depth of outdoor photos from an elevation model
+  - enhance: null        # all | dehaze | dof | refocus: what depth makes possible on a photo
   - cluster: threads     # threads | processes | distributed
   - _self_
 

@@ -56,6 +56,30 @@ BASES = {
         "dataset.aperture_samples=4",
         "terrain.trials=2",
     ],
+    "outdoor_dehaze": [
+        "+experiment=outdoor",
+        "dataset.width=160",
+        "dataset.height=120",
+        "dataset.aperture_samples=4",
+        "terrain.trials=2",
+        "enhance=dehaze",
+    ],
+    "outdoor_dof": [
+        "+experiment=outdoor",
+        "dataset.width=160",
+        "dataset.height=120",
+        "dataset.aperture_samples=4",
+        "terrain.trials=2",
+        "enhance=dof",
+    ],
+    "outdoor_refocus": [
+        "+experiment=outdoor",
+        "dataset.width=160",
+        "dataset.height=120",
+        "dataset.aperture_samples=4",
+        "terrain.trials=2",
+        "enhance=refocus",
+    ],
     "redwood": ["+experiment=redwood_tsdf"],
     "indoor_tsdf": ["dataset=indoor", "~sfm", "fuse=tsdf"],
     "middlebury": [
@@ -90,6 +114,10 @@ OPTION_BASE = {
     ("evaluate", "heldout"): "indoor",
     ("dataset", "outdoor"): "outdoor",
     ("terrain", "dem"): "outdoor",
+    ("enhance", "all"): "outdoor",
+    ("enhance", "dehaze"): "outdoor_dehaze",
+    ("enhance", "dof"): "outdoor_dof",
+    ("enhance", "refocus"): "outdoor_refocus",
 }
 NEEDS_DATA = {
     "temple": "temple_ring",
@@ -153,6 +181,8 @@ ALTERNATIVES = {
     "texture.empty_color": [0, 0, 0],
     "sfm.given_poses": "align",
     "dataset.airlight": [0.7, 0.75, 0.8],
+    "enhance.beta": "far",
+    "enhance.refocus_m": 20.0,
 }
 TOGETHER = {"dataset.intrinsics"}
 # Not a key ingredient by design: the data folder (its files' contents are; moving it keeps

@@ -7,5 +7,6 @@ defaults:
   - override /dataset: outdoor
   - override /sfm: null
   - override /terrain: dem
+  - override /enhance: all
 
 experiment: outdoor

@@ -72,6 +72,45 @@ def beta_from_depth(depth_m: np.ndarray, t_far: float = T_FAR) -> float:
     return float(-np.log(t_far) / finite.max())
 
 
+def estimate_beta(rgb: np.ndarray, depth_m: np.ndarray, airlight_rgb, bins: int = 24) -> float:
+    """``beta`` fitted to a hazy image and its depth: per pixel ``min_c I_c / A_c`` is
+    ``1 - t`` where the scene's own darkest channel is black (the dark channel prior), more
+    elsewhere; over log-spaced depth bins its 5th percentile ``y`` follows
+    ``1 - (1 - c) exp(-beta d)`` (c: the scene's darkest level, fitted with beta), whose beta
+    (log grid from 1e-6 to 1 per metre, then refined) fits them best."""
+    img = _check_rgb(rgb)
+    d = _check_depth(depth_m, img.shape)
+    A = np.maximum(np.asarray(airlight_rgb, np.float64), 1e-6)
+    dark = np.clip((img / A).min(axis=2), 0.0, 1.0)
+    fin = np.isfinite(d)
+    if fin.sum() < 100:
+        return beta_from_depth(d)
+    dv, kv = d[fin], dark[fin]
+    edges = np.geomspace(dv.min(), dv.max() * (1 + 1e-9), bins + 1)
+    idx = np.searchsorted(edges, dv, side="right") - 1
+    xs, ys = [], []
+    for b in range(bins):
+        m = idx == b
+        if m.sum() >= 20:
+            xs.append(float(np.median(dv[m])))
+            ys.append(float(np.percentile(kv[m], 5)))
+    if len(xs) < 3:
+        return beta_from_depth(d)
+    xs, ys = np.asarray(xs), np.asarray(ys)
+
+    def err(beta):
+        # the darkest scene pixels are not quite black: ``1 - y = (1 - c) t``, with the
+        # scene's own dark level c fitted for each beta in closed form
+        e = np.exp(-beta * xs)
+        k = float(np.clip((1.0 - ys) @ e / max(e @ e, 1e-300), 0.0, 1.0))
+        return float(np.sum((1.0 - ys - k * e) ** 2))
+
+    grid = np.geomspace(1e-6, 1.0, 121)
+    best = grid[int(np.argmin([err(b) for b in grid]))]
+    fine = np.geomspace(best / 1.2, best * 1.2, 41)
+    return float(fine[int(np.argmin([err(b) for b in fine]))])
+
+
 def dark_channel(rgb: np.ndarray, patch: int = 15) -> np.ndarray:
     """(H, W) minimum over the colour channels and a ``patch`` x ``patch`` square."""
     import cv2
@@ -113,16 +152,23 @@ def dehaze_with_depth(
 ) -> tuple[np.ndarray, dict]:
     """Haze removed with a depth map: ``(J, info)``; info has ``beta``, ``airlight``.
 
-    ``beta`` None: :func:`beta_from_depth`; ``airlight_rgb`` None: :func:`airlight` of the
-    dark channel in the sky (pixels of infinite depth) or over the image when there is none.
+    ``airlight_rgb`` None: :func:`airlight` of the dark channel in the sky (pixels of
+    infinite depth) or over the image when there is none.  ``beta``: a value, "far" (the
+    farthest point keeps t = 0.75, :func:`beta_from_depth`) or None (fitted,
+    :func:`estimate_beta`).
     """
     img = _check_rgb(rgb)
     d = _check_depth(depth_m, img.shape)
-    b = beta_from_depth(d) if beta is None else float(beta)
     if airlight_rgb is None:
         A = airlight(img, dark_channel(img, patch), sky=~np.isfinite(d))
     else:
         A = np.asarray(airlight_rgb, np.float64)
+    if beta is None:
+        b = estimate_beta(img, d, A)
+    elif beta == "far":
+        b = beta_from_depth(d)
+    else:
+        b = float(beta)
     J = recover(img, transmission(d, b), A, t_min)
     return J, {"beta": b, "airlight": [float(a) for a in A]}
 

@@ -165,3 +165,11 @@ class TerrainOutput:
 
     depth: dict[str, Node]  # TerrainDepth by view name
     metrics: Node | None = None  # Metrics terrain.* (scenes with ground truth)
+
+
+@dataclass(frozen=True)
+class EnhanceOutput:
+    """``enhance``: photos enhanced with their depth (haze removed, depth of field, focus)."""
+
+    views: dict[str, dict[str, Node]]  # EnhancedView by kind (dehaze, dof, refocus), by view
+    metrics: Node  # Metrics dehaze.*, dof.*, focus.*

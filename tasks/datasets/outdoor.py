@@ -73,7 +73,7 @@ DEFAULT_PARAMS: dict = {
     "supersample": 2,
     "dof_focal_mm": 85.0,  # the depth-of-field set: lens, f-number, focus distance
     "dof_f_number": 1.4,
-    "dof_focus_m": 30.0,
+    "dof_focus_m": 12.0,
     "aperture_samples": 48,  # rays per pixel over the aperture (a stratified disk)
     "dof_views": 1,  # the first dof_views views get the depth-of-field set
 }
@@ -281,7 +281,7 @@ def _value_noise(x, y, scale, seed):
     return (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv
 
 
-NOISE_OCTAVES = ((0.15, 0.3), (0.6, 0.3), (2.5, 0.3), (12.0, 0.25), (200.0, 0.2))
+NOISE_OCTAVES = ((0.03, 0.35), (0.15, 0.3), (0.6, 0.3), (2.5, 0.3), (12.0, 0.25), (200.0, 0.2))
 
 
 def surface_colour(X, normal, material, relief_m, footprint_m, seed=0):

@@ -217,7 +217,7 @@ def test_haze_removed_with_its_depth_is_the_scene():
     assert np.exp(-beta * 3000.0) == pytest.approx(haze.T_FAR)
     hazy = haze.add_haze(J, depth, beta, A)
     assert np.allclose(hazy[:30], A)  # the sky
-    out, info = haze.dehaze_with_depth(hazy, depth)
+    out, info = haze.dehaze_with_depth(hazy, depth, beta="far")
     assert info["beta"] == pytest.approx(beta)
     assert np.allclose(info["airlight"], A)  # found in the sky, from the dark channel
     assert np.allclose(out[30:], J[30:], atol=1e-9)
@@ -239,6 +239,16 @@ def test_depth_dehazing_beats_the_dark_channel_prior():
     d = haze.depth_from_transmission(t, beta)[ground]
     r = np.corrcoef(np.log(d.ravel()), np.log(depth[ground].ravel()))[0, 1]
     assert r > 0.5
+
+
+def test_beta_is_fitted_from_the_image_and_its_depth():
+    J, depth = hazy_landscape(seed=5)
+    A = np.array([0.8, 0.85, 0.9])
+    for beta in (2e-4, 6e-4, 1.5e-3):
+        hazy = haze.add_haze(J, depth, beta, A)
+        assert haze.estimate_beta(hazy, depth, A) == pytest.approx(beta, rel=0.15)
+    out, info = haze.dehaze_with_depth(haze.add_haze(J, depth, 6e-4, A), depth)
+    assert info["beta"] == pytest.approx(6e-4, rel=0.15)  # the default: fitted
 
 
 def test_guided_filter_keeps_the_guides_edges():

@@ -1,0 +1,50 @@
+"""End to end: ``+experiment=outdoor`` (issue 16, in progress) at 160 x 120.
+
+The built-in landscape, its coarse elevation model, depth from it at the phones' poses,
+aligned, scored over random pose distortions; haze removal, depth of field and focus
+distance from that depth.  What holds already is asserted: the chain runs and writes the
+DESIGN.md metric names, and the layered depth of field matches the ray-traced thin-lens image
+better than one Gaussian per pixel and above 30 dB.  The alignment's and the focus
+estimate's targets are not met yet (see the issue's note)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from tests.conftest import cli, metrics, shared_cache
+
+pytestmark = pytest.mark.slow
+
+SMALL = ["dataset.width=160", "dataset.height=120", "dataset.aperture_samples=16"]
+NAMES = (
+    "terrain.e_absr",
+    "terrain.e_absr_norm",
+    "terrain.unaligned.e_absr",
+    "terrain.unaligned.e_absr_norm",
+    "terrain.dcp.e_absr",
+    "terrain.dcp.e_absr_norm",
+    "terrain.rotation_error_rad",
+    "dehaze.psnr_db",
+    "dehaze.dcp.psnr_db",
+    "dof.psnr_db",
+    "dof.gaussian.psnr_db",
+    "focus.rel_error",
+)
+
+
+def test_outdoor_chain_runs_and_its_depth_of_field_matches_the_thin_lens(tmp_path_factory):
+    cache = shared_cache(tmp_path_factory)
+    run_dir = tmp_path_factory.mktemp("outdoor") / "run"
+    cli("+experiment=outdoor", *SMALL, "terrain.trials=6", f"hydra.run.dir={run_dir}",
+        f"cache.root={cache}")  # fmt: skip
+    m = metrics(run_dir)
+    print("\n" + ", ".join(f"{k} {m[k]:.4g}" for k in NAMES))
+    for k in NAMES:
+        assert k in m and math.isfinite(m[k]), k
+    assert m["terrain.trials"] == 6
+    assert m["dof.psnr_db"] >= 30.0 and m["dof.psnr_db"] > m["dof.gaussian.psnr_db"]
+    for view in ("view_000", "view_001", "view_002"):
+        for kind in ("dehaze", "dof", "refocus"):
+            assert (run_dir / "enhance" / f"{view}_{kind}.png").stat().st_size > 1000
