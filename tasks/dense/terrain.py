@@ -221,10 +221,15 @@ def refine_orientation(depth, K, pose, photo_rgb, p) -> tuple[np.ndarray, list]:
 
     def sample(img, pts, H, fill):
         q = H @ pts
-        u, v = (q[0] / q[2]).astype(np.float32), (q[1] / q[2]).astype(np.float32)
-        out = cv2.remap(img.astype(np.float32), u[None], v[None], cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=fill)[0]  # fmt: skip
-        return out.astype(np.float64)
+        n = q.shape[1]
+        rows = -(-n // 256)  # remap's maps are images: at most 32767 columns
+        u = np.full(rows * 256, -1e6, np.float32)
+        v = np.full(rows * 256, -1e6, np.float32)
+        u[:n], v[:n] = q[0] / q[2], q[1] / q[2]
+        out = cv2.remap(img.astype(np.float32), u.reshape(rows, 256), v.reshape(rows, 256),
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=fill)  # fmt: skip
+        return out.ravel()[:n].astype(np.float64)
 
     def cost(x, dmap, dimg):
         x = np.clip(x, -lim, lim)
