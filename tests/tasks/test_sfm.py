@@ -523,8 +523,8 @@ def test_every_value_is_read_by_a_task_and_the_log_level_by_none():
     keys = [*sfm.EXTRACT_KEYS, *sfm.MATCH_KEYS, *sfm.MAP_KEYS]
     assert set(keys) == set(sfm.DEFAULT_PARAMS) == set(SFM)
     assert not set(sfm.EXTRACT_KEYS) & set(sfm.MATCH_KEYS) & set(sfm.MAP_KEYS)
-    assert set(sfm.TRIANGULATE_KEYS) == set(sfm.MAP_KEYS) - {"refine_intrinsics"}
-    assert sfm.KnownPosesSfmConfig.__inert__ == ("refine_intrinsics",)
+    assert set(sfm.TRIANGULATE_KEYS) == set(sfm.MAP_KEYS) - {"refine_intrinsics", "given_poses"}
+    assert sfm.KnownPosesSfmConfig.__inert__ == ("refine_intrinsics", "given_poses")
     assert "colmap_log_level" not in SFM  # verbosity is no config value, in no key
     assert sfm._colmap_log_level() == 1  # WARNING unless the logger is at DEBUG
 
