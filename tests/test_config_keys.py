@@ -187,7 +187,7 @@ ALTERNATIVES = {
 TOGETHER = {"dataset.intrinsics"}
 # Not a key ingredient by design: the data folder (its files' contents are; moving it keeps
 # every key, tests/test_e2e_data.py) and the planner's name.
-NOT_KEYED = {"impl", "path"}
+NOT_KEYED = {"impl", "path", "dem_file", "ortho_file"}
 
 
 def _compose(overrides: list[str]) -> dict:

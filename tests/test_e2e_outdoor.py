@@ -13,7 +13,7 @@ import math
 
 import pytest
 
-from tests.conftest import cli, metrics, shared_cache
+from tests.conftest import cli, metrics, needs_data, shared_cache
 
 pytestmark = pytest.mark.slow
 
@@ -48,3 +48,21 @@ def test_outdoor_chain_runs_and_its_depth_of_field_matches_the_thin_lens(tmp_pat
     for view in ("view_000", "view_001", "view_002"):
         for kind in ("dehaze", "dof", "refocus"):
             assert (run_dir / "enhance" / f"{view}_{kind}.png").stat().st_size > 1000
+
+
+@needs_data("gsi_dem")
+def test_the_real_gsi_tile_through_the_chain(tmp_path_factory):
+    cache = shared_cache(tmp_path_factory)
+    run_dir = tmp_path_factory.mktemp("outdoor_gsi") / "run"
+    size = ["dataset.width=320", "dataset.height=240", "dataset.aperture_samples=8"]
+    cli("+experiment=outdoor_gsi", *size, "terrain.trials=9", f"hydra.run.dir={run_dir}",
+        f"cache.root={cache}")  # fmt: skip
+    m = metrics(run_dir)
+    print("\n" + ", ".join(f"{k} {m[k]:.4g}" for k in NAMES[:7]))
+    for k in NAMES[:7]:
+        assert k in m and math.isfinite(m[k]), k
+    # the tile's own relief, seen from 30 m: the model's depth at the given poses is already
+    # close, and the alignment brings the absolute E_absr down (measured: 0.046 -> 0.024;
+    # the normalised one rises, 0.044 -> 0.060: see the note)
+    assert m["terrain.e_absr"] < 0.8 * m["terrain.unaligned.e_absr"]
+    assert m["terrain.unaligned.e_absr"] < 0.2

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -57,6 +58,11 @@ DEFAULT_PARAMS: dict = {
     "extent_m": 3000.0,  # square side, metres
     "coarse_spacing_m": 30.0,  # the DEM's cells
     "relief_m": 400.0,  # height of the mountains in the north above the southern plain
+    # or a real elevation model: a GSI tile (.png, heights packed in RGB; no data: the sea,
+    # at 0 m) or a GeoTIFF, with its orthophoto for the colours; GSI tiles carry no spacing
+    "dem_file": None,
+    "dem_spacing_m": 3.9,  # a GSI tile's cells (zoom 15 at 35 deg north: 4.78 m x cos)
+    "ortho_file": None,
     # --- the detailed scene (dataset.scene) ------------------------------------------
     "refine": 6,  # the photos' terrain: cells refine x finer than the DEM's
     "detail_m": 6.0,  # fractal relief finer than the DEM's cells
@@ -67,6 +73,7 @@ DEFAULT_PARAMS: dict = {
     "height": 480,
     "focal_mm": 35.0,  # on a 36 x 24 mm sensor
     "pose_sigma_rad": 0.01,  # the given poses: each angle off by N(0, sigma)
+    "eye_height_m": 1.7,  # the cameras' height above the ground (known to the pipeline)
     # --- rendering (dataset.render) --------------------------------------------------
     "haze_beta": 0.0006,  # 1/m: transmission 0.55 at 1 km, 0.17 at 3 km
     "airlight": [0.80, 0.84, 0.90],  # linear RGB of the sky at infinity
@@ -78,7 +85,7 @@ DEFAULT_PARAMS: dict = {
     "dof_views": 1,  # the first dof_views views get the depth-of-field set
 }
 
-DEM_KEYS = ("seed", "extent_m", "coarse_spacing_m", "relief_m")
+DEM_KEYS = ("seed", "extent_m", "coarse_spacing_m", "relief_m", "dem_spacing_m")
 SCENE_KEYS = (
     "seed",
     "refine",
@@ -90,6 +97,7 @@ SCENE_KEYS = (
     "height",
     "focal_mm",
     "pose_sigma_rad",
+    "eye_height_m",
 )
 RENDER_KEYS = (
     "haze_beta",
@@ -106,7 +114,6 @@ VERSION = {"dem": "1", "scene": "1", "render": "1"}
 SENSOR_MM = (36.0, 24.0)
 SUN = np.array([0.45, 0.55, 0.70]) / np.linalg.norm([0.45, 0.55, 0.70])  # from the south-west
 MATERIALS = ("ground", "tree", "building")
-EYE_HEIGHT_M = 1.7  # the cameras' height above the ground (known to the pipeline)
 NEAR_M = 100.0  # the terrain's detail fades in from NEAR_M to 2 NEAR_M from a camera
 OBJECTS_AWAY_M = 250.0  # no tree or building nearer a camera
 
@@ -119,6 +126,10 @@ class OutdoorScene(DatasetMeta, stored_as="outdoor_scene"):
     true_cam_from_world: np.ndarray = _empty(0, 3, 4)  # (N, 3, 4) the cameras' real poses
     face_material: np.ndarray = _empty(0, dtype=np.int16)  # (F,) index into MATERIALS
     relief_m: float = 0.0
+    # the ground's colours from an orthophoto over the DEM's grid (read DEMs), or empty
+    ortho: np.ndarray = _empty(0, 0, 3, dtype=np.uint8)
+    ortho_origin_xy: list = field(default_factory=lambda: [0.0, 0.0])  # centre of (0, 0)
+    ortho_spacing_m: float = 1.0
 
 
 @dataclass
@@ -147,8 +158,23 @@ class OutdoorView(Artifact, stored_as="outdoor_view"):
     dof_lens: dict = field(default_factory=dict)
 
 
-def build_dem(p) -> TerrainModel:
-    """The coarse elevation model (module doc)."""
+def build_dem(p, dem_file=None, ortho_file=None) -> TerrainModel:
+    """The coarse elevation model (module doc), or the one read from ``dem_file``."""
+    if dem_file:
+        from tasks.io.dem import read_geotiff, read_gsi_png
+
+        path = str(dem_file)
+        if path.lower().endswith((".tif", ".tiff")):
+            t = read_geotiff(path, ortho_file)
+        else:
+            t = read_gsi_png(path, float(p["dem_spacing_m"]), (0.0, 0.0), ortho_file)
+        h, w = t.height_m.shape
+        t.origin_xy = [0.0, t.spacing_m * (h - 1)]  # the south-west corner at (0, 0)
+        sea = np.isnan(t.height_m)
+        if sea.any():  # no data: the sea, at sea level
+            t.height_m = np.where(sea, 0.0, t.height_m)
+            t.source += f" ({sea.mean():.0%} no data, set to 0 m: the sea)"
+        return t
     extent, spacing = float(p["extent_m"]), float(p["coarse_spacing_m"])
     n = int(round(extent / spacing)) + 1
     if n < 8:
@@ -189,19 +215,22 @@ def _cone(c, radius, h, z0, n=10):
 def build_scene(p, dem: TerrainModel) -> OutdoorScene:
     """The detailed terrain, trees, buildings and cameras (module doc)."""
     rng = np.random.default_rng(int(p["seed"]) + 1)
-    extent = dem.spacing_m * (dem.height_m.shape[0] - 1)
+    extent = dem.spacing_m * (min(dem.height_m.shape) - 1)
     w, h = int(p["width"]), int(p["height"])
     fx = float(p["focal_mm"]) / SENSOR_MM[0] * w
     K = intrinsics(fx, fx, (w - 1) / 2.0, (h - 1) / 2.0)
     n = int(p["n_views"])
-    xs = extent * np.linspace(0.4, 0.6, n) if n > 1 else np.array([extent / 2])
-    ys = 120.0 + 40.0 * np.arange(n)
+    x0 = dem.origin_xy[0]
+    xs = x0 + extent * (np.linspace(0.4, 0.6, n) if n > 1 else np.array([0.5]))
+    eye = float(p["eye_height_m"])
+    y0 = dem.origin_xy[1] - dem.spacing_m * (dem.height_m.shape[0] - 1)  # the southern edge
+    ys = y0 + min(120.0, 0.1 * extent) + min(40.0, 0.03 * extent) * np.arange(n)
     # the detail fades out within NEAR_M of the cameras: the ground at their feet is what
     # the model says (their height above it is known), the far terrain has its own relief
     factor = int(p["refine"])
     hf = (dem.height_m.shape[0] - 1) * factor + 1
     fx_grid = np.arange(hf) * dem.spacing_m / factor
-    gx, gy = np.meshgrid(fx_grid, extent - fx_grid)
+    gx, gy = np.meshgrid(x0 + fx_grid, dem.origin_xy[1] - fx_grid)
     near = np.min([np.hypot(gx - x, gy - y) for x, y in zip(xs, ys)], axis=0)
     scale = np.clip((near - NEAR_M) / NEAR_M, 0.0, 1.0)
     fine = refine(dem, factor, float(p["detail_m"]), int(p["seed"]) + 2, detail_scale=scale)
@@ -209,7 +238,7 @@ def build_scene(p, dem: TerrainModel) -> OutdoorScene:
     parts_V, parts_F, mats = [V], [F], [np.zeros(len(F), np.int16)]
     eyes, true_poses, given = [], [], []
     for i, (x, y) in enumerate(zip(xs, ys)):
-        z = float(sample_height(fine, np.array([x]), np.array([y]))[0]) + EYE_HEIGHT_M
+        z = float(sample_height(fine, np.array([x]), np.array([y]))[0]) + eye
         eyes.append((x, y, z))
         yaw = np.radians(-12.0 + 24.0 * i / max(n - 1, 1))
         pitch = np.radians(2.0)
@@ -260,6 +289,13 @@ def build_scene(p, dem: TerrainModel) -> OutdoorScene:
         true_cam_from_world=np.stack(true_poses),
         face_material=np.concatenate(mats),
         relief_m=float(np.nanmax(dem.height_m)),
+        ortho=dem.colour,
+        ortho_origin_xy=list(dem.origin_xy),
+        ortho_spacing_m=dem.spacing_m
+        * (dem.height_m.shape[1] - 1)
+        / max(dem.colour.shape[1] - 1, 1)
+        if dem.colour.size
+        else 1.0,
     )
 
 
@@ -312,6 +348,23 @@ def surface_colour(X, normal, material, relief_m, footprint_m, seed=0):
     return np.clip(col, 0.0, 1.0)
 
 
+def _ortho_colour(scene: OutdoorScene, X: np.ndarray) -> np.ndarray:
+    """(N, 3) linear colour of the orthophoto at the ground points X (bilinear)."""
+    o = scene.ortho.astype(np.float64) / 255.0
+    lin = np.where(o <= 0.04045, o / 12.92, ((o + 0.055) / 1.055) ** 2.4)
+    h, w = lin.shape[:2]
+    c = np.clip((X[:, 0] - scene.ortho_origin_xy[0]) / scene.ortho_spacing_m, 0, w - 1.001)
+    r = np.clip((scene.ortho_origin_xy[1] - X[:, 1]) / scene.ortho_spacing_m, 0, h - 1.001)
+    c0, r0 = c.astype(int), r.astype(int)
+    fc, fr = (c - c0)[:, None], (r - r0)[:, None]
+    return (
+        lin[r0, c0] * (1 - fc) * (1 - fr)
+        + lin[r0, c0 + 1] * fc * (1 - fr)
+        + lin[r0 + 1, c0] * (1 - fc) * fr
+        + lin[r0 + 1, c0 + 1] * fc * fr
+    )
+
+
 def _sky(dirs):
     """(N, 3) linear haze-free sky colour along world ray directions."""
     el = np.clip(dirs[:, 2], 0.0, 1.0)[:, None]
@@ -361,6 +414,11 @@ def _shade(caster, scene: OutdoorScene, origins, dirs, pixel_rad: float):
         mat = scene.face_material[prim[hit].astype(np.int64)]
         cos = np.clip(-(n * dirs[hit]).sum(1), 0.05, 1.0)
         albedo = surface_colour(X, n, mat, scene.relief_m, t[hit] * pixel_rad / cos)
+        if scene.ortho.size:  # a read DEM: the ground's colour from its orthophoto
+            ground = mat == 0
+            albedo[ground] = _ortho_colour(scene, X[ground]) * (
+                albedo[ground].mean(axis=1, keepdims=True) / 0.2
+            ).clip(0.6, 1.4)
         light = 0.25 + 0.85 * np.clip(n @ SUN, 0.0, 1.0)
         col[hit] = albedo * light[:, None]
     return col, t
@@ -442,8 +500,8 @@ def _depth_of_field_set(out: OutdoorView, caster, scene, pose, K, w, h, ss, p) -
 
 
 @task("dataset.dem", version=VERSION["dem"], reads=DEM_KEYS)
-def _dem_task(params) -> TerrainModel:
-    return build_dem(params)
+def _dem_task(params, dem_file=None, ortho_file=None) -> TerrainModel:
+    return build_dem(params, dem_file, ortho_file)
 
 
 @task("dataset.scene", version=VERSION["scene"], reads=SCENE_KEYS)
@@ -464,7 +522,17 @@ CONFIGS = {("dataset", "outdoor"): OutdoorDatasetConfig}
 
 def plan_outdoor(cfg: dict, g) -> DatasetOutput:
     """The coarse DEM, the scene on it, one render task per view."""
-    dem = g.task(_dem_task, describes="built-in outdoor elevation model (coarse)")
+    files = {k: str(cfg[k]) for k in ("dem_file", "ortho_file") if cfg.get(k)}
+    for k, f in files.items():
+        if not Path(f).is_file():
+            raise InputError(f"dataset.{k}={f}: no such file")
+    dem = g.task(
+        _dem_task,
+        files=files,
+        describes=f"elevation model {Path(files['dem_file']).name}"
+        if files.get("dem_file")
+        else "built-in outdoor elevation model (coarse)",
+    )
     scene = g.task(_scene_task, inputs={"dem": dem}, describes="built-in outdoor scene")
     names = [f"view_{i:03d}" for i in range(int(cfg["n_views"]))]
     renders = g.map(
