@@ -240,7 +240,7 @@ def refine_orientation(depth, K, pose, photo_rgb, p) -> tuple[np.ndarray, list]:
             return 2.0
         a, b = s[ok], target[ok]
         a = (a - a.mean()) / max(a.std(), 1e-9)
-        ncc = float(np.mean(a * (b - b[ok].mean() if False else b)))
+        ncc = float(np.mean(a * b))  # b: the model haze, standardised over the grid
         e = float(sample(dmap, epts, H, cap) @ ew) / cap if len(xs) else 0.0
         return (1.0 - ncc) + e
 
