@@ -1,4 +1,5 @@
-"""Image helpers shared by the stages: decoding a file, undistortion, grey levels, false colour.
+"""Image helpers shared by the stages: decoding a file, undistortion, grey levels, sRGB and
+linear light, false colour.
 
 Pixel conventions are those of :mod:`tasks.core.geometry`; images are (H, W, 3) uint8 sRGB.
 OpenCV does the filtering; Pillow the decoding.
@@ -53,6 +54,39 @@ def to_gray(rgb: np.ndarray) -> np.ndarray:
     else:
         g = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
     return g.astype(np.float32) / (255.0 if g.dtype == np.uint8 else 1.0)
+
+
+# sRGB (IEC 61966-2-1) of the 256 8-bit levels in linear light; float32 for the renderers
+SRGB_TO_LINEAR_F64 = np.where(
+    (_x := np.arange(256) / 255.0) <= 0.04045, _x / 12.92, ((_x + 0.055) / 1.055) ** 2.4
+)
+SRGB_TO_LINEAR = SRGB_TO_LINEAR_F64.astype(np.float32)
+
+
+def srgb_to_linear(rgb: np.ndarray) -> np.ndarray:
+    """uint8 sRGB (any shape) -> float64 linear light in [0, 1]."""
+    return SRGB_TO_LINEAR_F64[np.asarray(rgb, np.uint8)]
+
+
+def linear_to_srgb_u8(lin: np.ndarray) -> np.ndarray:
+    """Linear intensities (clipped to [0, 1]) to 8-bit sRGB; ``SRGB_TO_LINEAR[v]`` is the
+    inverse (a 256-entry table)."""
+    lin = np.clip(lin, 0.0, 1.0)
+    srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(lin, 1 / 2.4) - 0.055)
+    return np.round(srgb * 255.0).astype(np.uint8)
+
+
+def depth_picture(depth_z_m: np.ndarray) -> np.ndarray:
+    """(H, W) z-depth (inf: sky) -> (H, W, 3) uint8 RGB: log depth in the turbo colour map
+    between its 1st and 99th percentiles, near red and far blue, the sky light blue."""
+    z = np.asarray(depth_z_m, np.float64)
+    fin = np.isfinite(z)
+    lz = np.log(np.where(fin, z, 1.0))
+    lo, hi = np.percentile(lz[fin], [1, 99]) if fin.any() else (0.0, 1.0)
+    g = np.clip((lz - lo) / max(hi - lo, 1e-9), 0, 1)
+    c = cv2.applyColorMap((255 * (1 - g)).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
+    c[~fin] = (135, 206, 235)
+    return np.ascontiguousarray(c)
 
 
 def colourise(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:

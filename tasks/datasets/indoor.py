@@ -726,7 +726,7 @@ def _paint_marker(texture: np.ndarray, marker: TableMarker) -> np.ndarray:
     """
     import cv2
 
-    from tasks.datasets.render import SRGB_TO_LINEAR, linear_to_srgb_u8
+    from tasks.core.image import SRGB_TO_LINEAR, linear_to_srgb_u8
 
     b = marker.board
     board = cv2.aruco.CharucoBoard(

@@ -45,10 +45,10 @@ from pipeline.taskdef import schema, task
 from tasks.core.artifacts import DatasetMeta, TerrainModel
 from tasks.core.geometry import cam_from_ypr, intrinsics
 from tasks.core.haze import add_haze
+from tasks.core.image import linear_to_srgb_u8, srgb_to_linear
 from tasks.core.outputs import DatasetOutput, ViewInput
 from tasks.core.raycast import RayCaster
 from tasks.core.terrain import fractal_noise, refine, sample_height, terrain_mesh
-from tasks.datasets.render import linear_to_srgb_u8
 
 log = logging.getLogger(__name__)
 
@@ -350,8 +350,7 @@ def surface_colour(X, normal, material, relief_m, footprint_m, seed=0):
 
 def _ortho_colour(scene: OutdoorScene, X: np.ndarray) -> np.ndarray:
     """(N, 3) linear colour of the orthophoto at the ground points X (bilinear)."""
-    o = scene.ortho.astype(np.float64) / 255.0
-    lin = np.where(o <= 0.04045, o / 12.92, ((o + 0.055) / 1.055) ** 2.4)
+    lin = srgb_to_linear(scene.ortho)
     h, w = lin.shape[:2]
     c = np.clip((X[:, 0] - scene.ortho_origin_xy[0]) / scene.ortho_spacing_m, 0, w - 1.001)
     r = np.clip((scene.ortho_origin_xy[1] - X[:, 1]) / scene.ortho_spacing_m, 0, h - 1.001)

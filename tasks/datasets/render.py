@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from tasks.core.artifacts import RenderedView
+from tasks.core.image import SRGB_TO_LINEAR, linear_to_srgb_u8
 from tasks.core.raycast import pinhole_rays
 
 if TYPE_CHECKING:
@@ -69,19 +70,6 @@ def scale_k(K: np.ndarray, s: float) -> np.ndarray:
     out[0, 2] = s * (K[0, 2] + 0.5) - 0.5
     out[1, 2] = s * (K[1, 2] + 0.5) - 0.5
     return out
-
-
-SRGB_TO_LINEAR = np.where(
-    (x := np.arange(256) / 255.0) <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4
-).astype(np.float32)
-
-
-def linear_to_srgb_u8(lin: np.ndarray) -> np.ndarray:
-    """Linear intensities (clipped to [0, 1]) to 8-bit sRGB; ``SRGB_TO_LINEAR[v]`` is the
-    inverse (a 256-entry table)."""
-    lin = np.clip(lin, 0.0, 1.0)
-    srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(lin, 1 / 2.4) - 0.055)
-    return np.round(srgb * 255.0).astype(np.uint8)
 
 
 class _Renderer:

@@ -157,15 +157,6 @@ def depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
     return e & np.isfinite(depth)
 
 
-def _rotation(dyaw, dpitch, droll):
-    """Camera-frame rotation of small yaw (about -y... image up), pitch and roll offsets,
-    composed as :func:`cam_from_ypr` composes them at zero."""
-    return (
-        cam_from_ypr((0.0, 0.0, 0.0), dyaw, dpitch, droll)[:, :3]
-        @ cam_from_ypr((0.0, 0.0, 0.0), 0.0, 0.0, 0.0)[:, :3].T
-    )
-
-
 def haze_density(photo_rgb: np.ndarray, patch: int = 1) -> np.ndarray:
     """(H, W) the photo's dark channel (linear light): in haze it grows with distance
     (``A (1 - t)``, the dark channel prior), whatever the colours of the scene.  Per pixel
@@ -368,8 +359,7 @@ def evaluate_view(terrain, caster, K, true_pose, truth, photo: ImageArtifact, p,
         err0 = np.radians(rotation_angle_deg(given[:, :3] @ true_pose[:, :3].T))
         err1 = np.radians(rotation_angle_deg(out.cam_from_world[:, :3] @ true_pose[:, :3].T))
         rows.append((ua, un, aa, an, err0, err1))
-    finite = np.asarray(out.unaligned_z_m, np.float64)
-    beta = beta_from_depth(np.where(np.isfinite(finite), finite, np.nan))
+    beta = beta_from_depth(out.unaligned_z_m)  # its finite depths
     da, dn = e_absr(dark_channel_depth(photo.rgb, beta), truth)
     return np.asarray(rows), (da, dn)
 
@@ -432,18 +422,11 @@ def export_depth(d: TerrainDepth, run_dir) -> dict:
 
     import cv2
 
+    from tasks.core.image import depth_picture
+
     out = Path(run_dir) / "terrain"
     out.mkdir(parents=True, exist_ok=True)
-    pics = []
-    for z in (d.unaligned_z_m, d.depth_z_m):
-        z = np.asarray(z, np.float64)
-        fin = np.isfinite(z)
-        lz = np.log(np.where(fin, z, 1.0))
-        lo, hi = np.percentile(lz[fin], [1, 99]) if fin.any() else (0.0, 1.0)
-        g = np.clip((lz - lo) / max(hi - lo, 1e-9), 0, 1)
-        c = cv2.applyColorMap((255 * (1 - g)).astype(np.uint8), cv2.COLORMAP_TURBO)
-        c[~fin] = (235, 206, 135)  # sky: light blue (BGR)
-        pics.append(c)
+    pics = [depth_picture(z)[..., ::-1] for z in (d.unaligned_z_m, d.depth_z_m)]  # BGR
     path = out / f"{d.name}.png"
     cv2.imwrite(str(path), np.hstack(pics))
     return {f"terrain_{d.name}": f"terrain/{d.name}.png"}

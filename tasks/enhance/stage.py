@@ -36,6 +36,7 @@ from pipeline.artifacts import empty as _empty
 from pipeline.taskdef import schema, task
 from tasks.core.artifacts import ImageArtifact
 from tasks.core.haze import dehaze_dark_channel, dehaze_with_depth
+from tasks.core.image import depth_picture, linear_to_srgb_u8, srgb_to_linear
 from tasks.enhance.lens import ThinLens, depth_of_field, focus_distance, gaussian_per_pixel
 
 log = logging.getLogger(__name__)
@@ -69,31 +70,6 @@ class EnhancedView(Artifact, stored_as="enhanced_view"):
     values: dict = field(default_factory=dict)  # metric name (without the view) -> value
 
 
-def to_linear(rgb: np.ndarray) -> np.ndarray:
-    x = np.asarray(rgb, np.float64) / 255.0
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
-
-
-def to_srgb(lin: np.ndarray) -> np.ndarray:
-    x = np.clip(lin, 0.0, 1.0)
-    s = np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
-    return np.round(s * 255.0).astype(np.uint8)
-
-
-def depth_picture(depth: np.ndarray) -> np.ndarray:
-    """(H, W, 3) sRGB: log depth in a colour map, the sky light blue."""
-    import cv2
-
-    z = np.asarray(depth, np.float64)
-    fin = np.isfinite(z)
-    lz = np.log(np.where(fin, z, 1.0))
-    lo, hi = np.percentile(lz[fin], [1, 99]) if fin.any() else (0.0, 1.0)
-    g = np.clip((lz - lo) / max(hi - lo, 1e-9), 0, 1)
-    c = cv2.applyColorMap((255 * (1 - g)).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
-    c[~fin] = (135, 206, 235)
-    return c
-
-
 def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
     d = (np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2
     if mask is not None:
@@ -104,11 +80,11 @@ def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
 
 def dehaze_view(image: ImageArtifact, depth, render, p) -> EnhancedView:
     d = np.asarray(depth.depth_z_m, np.float64)
-    lin = to_linear(image.rgb)
+    lin = srgb_to_linear(image.rgb)
     J, info = dehaze_with_depth(lin, d, beta=p["beta"], t_min=float(p["t_min"]),
                                 patch=int(p["patch"]))  # fmt: skip
     dcp, _, _ = dehaze_dark_channel(lin, patch=int(p["patch"]), t_min=float(p["t_min"]))
-    out, base = to_srgb(J), to_srgb(dcp)
+    out, base = linear_to_srgb_u8(J), linear_to_srgb_u8(dcp)
     values = {"beta": info["beta"]}
     if render is not None and getattr(render, "rgb_clear", np.zeros(0)).size:
         truth = np.asarray(render.depth_z_m, np.float64)
@@ -135,9 +111,9 @@ def dof_view(image: ImageArtifact, depth, render, p) -> EnhancedView:
     lens, sharp, d, ref = _lens_of(render, p)
     if sharp is None:
         sharp, d = image.rgb, np.asarray(depth.depth_z_m, np.float64)
-    out_lin, info = depth_of_field(to_linear(sharp), d, lens, float(p["layer_px"]))
-    gauss = to_srgb(gaussian_per_pixel(to_linear(sharp), d, lens))
-    out = to_srgb(out_lin)
+    out_lin, info = depth_of_field(srgb_to_linear(sharp), d, lens, float(p["layer_px"]))
+    gauss = linear_to_srgb_u8(gaussian_per_pixel(srgb_to_linear(sharp), d, lens))
+    out = linear_to_srgb_u8(out_lin)
     values = {"layers": info["layers"], "max_blur_px": info["max_blur_px"]}
     if ref is not None:
         values["psnr_db"] = psnr(out, ref)
@@ -153,7 +129,7 @@ def refocus_view(image: ImageArtifact, depth, render, p) -> EnhancedView:
         known = float(render.dof_lens["focus_m"])
     else:
         photo, d, known = image.rgb, np.asarray(depth.depth_z_m, np.float64), None
-    est, info = focus_distance(to_linear(photo), d, float(p["share"]), float(p["sigma_px"]))
+    est, info = focus_distance(srgb_to_linear(photo), d, float(p["share"]), float(p["sigma_px"]))
     values = {"focus_m": est, "pixels": info["pixels"]}
     if known is not None:
         values["rel_error"] = abs(est / known - 1.0)
@@ -162,7 +138,7 @@ def refocus_view(image: ImageArtifact, depth, render, p) -> EnhancedView:
         lens0 = _lens_of(render, DOF_PARAMS)[0]
         lens = ThinLens(lens0.focal_mm, float(p["refocus_f_number"]), float(p["refocus_m"]),
                         lens0.sensor_diagonal_mm)  # fmt: skip
-        out = to_srgb(depth_of_field(to_linear(photo), d, lens)[0])
+        out = linear_to_srgb_u8(depth_of_field(srgb_to_linear(photo), d, lens)[0])
     panel = np.hstack([np.asarray(photo), depth_picture(d), out])
     log.info("refocus %s: focus distance %.1f m%s", image.name, est,
              f" (known {known:.1f} m)" if known else "")  # fmt: skip

@@ -7,10 +7,10 @@ import pytest
 
 from pipeline.taskdef import defaults
 from tasks.core.geometry import cam_from_ypr, camera_center, rotation_angle_deg, ypr_from_cam
+from tasks.core.image import SRGB_TO_LINEAR
 from tasks.core.raycast import RayCaster
 from tasks.core.terrain import terrain_mesh
 from tasks.datasets import outdoor as od
-from tasks.datasets.render import SRGB_TO_LINEAR
 from tasks.dense import terrain as tr
 
 P = defaults(od.OutdoorDatasetConfig, width=160, height=120, aperture_samples=4, dof_views=1)
