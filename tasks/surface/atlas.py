@@ -332,13 +332,12 @@ def fill_unseen_colours(
     in components without any seen face get none).
     """
     col = np.asarray(face_colour, np.float64).copy()
-    have = np.asarray(seen, bool).copy()
-    filled = np.zeros(len(have), bool)
-    a, b = pairs[:, 0], pairs[:, 1]
+    seen = np.asarray(seen, bool)
+    have = seen.copy()
     nF = len(have)
+    src = np.concatenate([pairs[:, 0], pairs[:, 1]])  # each shared edge, both ways
+    dst = np.concatenate([pairs[:, 1], pairs[:, 0]])
     for _ in range(max_rings):
-        src = np.concatenate([a, b])
-        dst = np.concatenate([b, a])
         m = have[src] & ~have[dst]
         if not m.any():
             break
@@ -347,7 +346,7 @@ def fill_unseen_colours(
         for k in range(3):
             col[new, k] = np.bincount(dst[m], col[src[m], k], nF)[new] / cnt[new]
         have |= new
-        filled |= new
+    filled = have & ~seen
     return col, filled
 
 

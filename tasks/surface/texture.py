@@ -347,18 +347,18 @@ def texture_mrf(
     phases["atlas"] = time.perf_counter() - t
     t = time.perf_counter()
     blended, gains = 0, None
+    every = blend_weights(obs.quality, allowed, 0)  # each allowed view of each face
     if blend != 1:
-        weights = blend_weights(obs.quality, allowed, blend)
+        weights = every if blend == 0 else blend_weights(obs.quality, allowed, blend)
         if p["exposure_compensation"]:
             gains = exposure_gains(obs.colour, weights)
         atlas, blended = blend_atlas(atlas, corner_px, V, F, labels, weights, views, gains)
     filled = 0
     if p["fill_unseen"] and (labels < 0).any() and (labels >= 0).any():
-        w = blend_weights(obs.quality, allowed, 0)
         g = gains if gains is not None else np.ones((len(views), 3))
-        wsum = w.sum(axis=0)
+        wsum = every.sum(axis=0)
         with np.errstate(invalid="ignore", divide="ignore"):
-            face_colour = np.einsum("lf,lfc->fc", w, obs.colour * g[:, None, :]) / wsum[:, None]
+            face_colour = np.einsum("lf,lfc->fc", every, obs.colour * g[:, None, :]) / wsum[:, None]
         colour, fill = fill_unseen_colours(face_colour, labels >= 0, pairs)
         atlas, corner_px = append_colour_blocks(
             atlas, corner_px, np.flatnonzero(fill), colour[fill]
