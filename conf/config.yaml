@@ -17,6 +17,7 @@ defaults:
   - evaluate: null       # heldout: render the textured mesh at held-out views, PSNR/SSIM
   - terrain: null        # dem: absolute depth of outdoor photos from an elevation model
   - enhance: null        # all | dehaze | dof | refocus: what depth makes possible on a photo
+  - synthesize: null     # dibr | mpi: held-out views rendered from the others' depth maps
   - cluster: threads     # threads | processes | distributed
   - _self_
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-STAGE_PACKAGES = ("datasets", "sparse", "dense", "fusion", "surface", "analysis", "enhance")
+STAGE_PACKAGES = ("datasets", "sparse", "dense", "fusion", "surface", "analysis", "enhance", "synthesis")
 SHARED_PACKAGES = ("core", "io")
 
 

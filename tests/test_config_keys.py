@@ -80,6 +80,8 @@ BASES = {
         "terrain.trials=2",
         "enhance=refocus",
     ],
+    "indoor_dibr": ["+experiment=indoor", *SMALL_INDOOR, "synthesize=dibr"],
+    "indoor_mpi": ["+experiment=indoor", *SMALL_INDOOR, "synthesize=mpi"],
     "redwood": ["+experiment=redwood_tsdf"],
     "indoor_tsdf": ["dataset=indoor", "~sfm", "fuse=tsdf"],
     "middlebury": [
@@ -118,6 +120,8 @@ OPTION_BASE = {
     ("enhance", "dehaze"): "outdoor_dehaze",
     ("enhance", "dof"): "outdoor_dof",
     ("enhance", "refocus"): "outdoor_refocus",
+    ("synthesize", "dibr"): "indoor_dibr",
+    ("synthesize", "mpi"): "indoor_mpi",
 }
 NEEDS_DATA = {
     "temple": "temple_ring",
@@ -183,6 +187,9 @@ ALTERNATIVES = {
     "dataset.airlight": [0.7, 0.75, 0.8],
     "enhance.beta": "far",
     "enhance.refocus_m": 20.0,
+    "synthesize.depth": "ground_truth",
+    "synthesize.ssim_window": 9,
+    "synthesize.without_holdout": "skip",  # the base holds views out: skip changes nothing
 }
 TOGETHER = {"dataset.intrinsics"}
 # Not a key ingredient by design: the data folder (its files' contents are; moving it keeps

@@ -47,7 +47,9 @@ from pipeline.artifacts import Artifact, Metrics, empty, export_metrics
 from pipeline.graph import PlanError
 from pipeline.taskdef import schema, task
 from tasks.core.artifacts import ImageArtifact, SparseModel, TexturedMesh
-from tasks.core.image import undistort_rgb
+from tasks.core.evaluation import compare_images as compare
+from tasks.core.evaluation import side_by_side
+from tasks.core.image import undistort_rgb, write_picture
 from tasks.core.outputs import EvaluateOutput
 from tasks.core.raycast import RayCaster
 from tasks.core.selection import held_out_of
@@ -188,45 +190,6 @@ def render_supersampled(
     return out, covered, (shown if unseen else hit.any(axis=(1, 3)))
 
 
-def compare(
-    render: np.ndarray, photo: np.ndarray, covered: np.ndarray, ssim_window: int = 7
-) -> dict:
-    """PSNR (dB), mean SSIM and coverage of ``render`` vs ``photo`` ((H, W, 3) uint8).
-
-    Over the ``covered`` (H, W) pixels; see the module doc.
-    """
-    from skimage.metrics import structural_similarity
-
-    r = np.asarray(render, np.float64)
-    ph = np.asarray(photo, np.float64)
-    if r.shape != ph.shape:
-        raise ValueError(f"{render.shape=} but the photo is {photo.shape}")
-    n = int(covered.sum())
-    out = {"coverage": float(covered.mean()), "pixels": n}
-    if n == 0:
-        out.update(psnr_db=float("nan"), ssim=float("nan"))
-        return out
-    mse = float(np.mean((r[covered] - ph[covered]) ** 2))
-    out["psnr_db"] = float("inf") if mse == 0 else float(10.0 * np.log10(255.0**2 / mse))
-    filled = np.where(covered[..., None], r, ph)
-    _, smap = structural_similarity(
-        ph, filled, channel_axis=2, data_range=255.0, win_size=int(ssim_window), full=True
-    )
-    out["ssim"] = float(smap[covered].mean())
-    return out
-
-
-def side_by_side(
-    render: np.ndarray, photo: np.ndarray, covered: np.ndarray, gain: float = 4.0
-) -> np.ndarray:
-    """(H, 3 W, 3) uint8: render | photo | error (|render - photo| x gain, grey; uncovered blue)."""
-    err = np.abs(render.astype(np.float32) - photo.astype(np.float32)).mean(axis=2) * gain
-    err = np.clip(np.rint(err), 0, 255).astype(np.uint8)
-    err_rgb = np.repeat(err[..., None], 3, axis=2)
-    err_rgb[~covered] = (0, 0, 96)
-    return np.concatenate([render, photo, err_rgb], axis=1)
-
-
 def evaluate_view(
     tm: TexturedMesh, image: ImageArtifact, model: SparseModel, params
 ) -> HeldoutView:
@@ -329,14 +292,9 @@ def metrics_task(params, views: list) -> Metrics:
 
 
 def export_view(view: HeldoutView, run_dir: Path) -> dict:
-    import cv2
-
     if view.problem or view.panel.size == 0:
         return {}
-    out = Path(run_dir) / "heldout" / f"{view.name}.png"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out), cv2.cvtColor(np.asarray(view.panel), cv2.COLOR_RGB2BGR))
-    return {f"heldout_{view.name}": f"heldout/{view.name}.png"}
+    return {f"heldout_{view.name}": write_picture(view.panel, run_dir, f"heldout/{view.name}.png")}
 
 
 def plan_heldout(cfg: dict, g) -> EvaluateOutput:

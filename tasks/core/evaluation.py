@@ -17,6 +17,8 @@ the frames named by the arguments; nothing is read from or written to disk.
   completeness at a threshold tau (cloud-to-sample nearest neighbours with scipy's cKDTree),
   F-score ``2 P R / (P + R)``.
 * :func:`depth_errors`: AbsRel ``mean |d - d*| / d*`` and the shares within 1 % and 5 %.
+* :func:`compare_images`: PSNR, SSIM and coverage of a rendered or synthesised view against
+  its photo over the covered pixels; :func:`side_by_side`: render | photo | error.
 
 Library: open3d (ray casting, closest points), scipy (k-d tree); the rest is numpy.
 """
@@ -356,3 +358,45 @@ def score_against_ground_truth(
         textureless=[o["name"] for o in meta.gt_objects if o.get("textureless")],
         seed=seed,
     )
+
+
+def compare_images(
+    render: np.ndarray, photo: np.ndarray, covered: np.ndarray, ssim_window: int = 7
+) -> dict:
+    """PSNR (dB), mean SSIM and coverage of ``render`` vs ``photo`` ((H, W, 3) uint8).
+
+    PSNR = 10 log10(255^2 / MSE) over the RGB values of the ``covered`` (H, W) pixels; SSIM:
+    ``skimage.metrics.structural_similarity`` (RGB, ``ssim_window`` windows, data range 255)
+    of the photo and the render with its uncovered pixels filled with the photo's, averaged
+    over the covered pixels; coverage: the covered share of the image.
+    """
+    from skimage.metrics import structural_similarity
+
+    r = np.asarray(render, np.float64)
+    ph = np.asarray(photo, np.float64)
+    if r.shape != ph.shape:
+        raise ValueError(f"{render.shape=} but the photo is {photo.shape}")
+    n = int(covered.sum())
+    out = {"coverage": float(covered.mean()), "pixels": n}
+    if n == 0:
+        out.update(psnr_db=float("nan"), ssim=float("nan"))
+        return out
+    mse = float(np.mean((r[covered] - ph[covered]) ** 2))
+    out["psnr_db"] = float("inf") if mse == 0 else float(10.0 * np.log10(255.0**2 / mse))
+    filled = np.where(covered[..., None], r, ph)
+    _, smap = structural_similarity(
+        ph, filled, channel_axis=2, data_range=255.0, win_size=int(ssim_window), full=True
+    )
+    out["ssim"] = float(smap[covered].mean())
+    return out
+
+
+def side_by_side(
+    render: np.ndarray, photo: np.ndarray, covered: np.ndarray, gain: float = 4.0
+) -> np.ndarray:
+    """(H, 3 W, 3) uint8: render | photo | error (|render - photo| x gain, grey; uncovered blue)."""
+    err = np.abs(render.astype(np.float32) - photo.astype(np.float32)).mean(axis=2) * gain
+    err = np.clip(np.rint(err), 0, 255).astype(np.uint8)
+    err_rgb = np.repeat(err[..., None], 3, axis=2)
+    err_rgb[~covered] = (0, 0, 96)
+    return np.concatenate([render, photo, err_rgb], axis=1)

@@ -160,3 +160,16 @@ def decode_image(
         raise InputError(f"{path}: image too large ({exc}): not decoded") from exc
     except (OSError, SyntaxError, ValueError) as exc:
         raise InputError(f"{path}: corrupt image ({exc})") from exc
+
+
+def write_picture(rgb: np.ndarray, run_dir, rel: str) -> str:
+    """Write an (H, W, 3) uint8 RGB picture to ``run_dir / rel`` (PNG, folders made);
+    returns ``rel`` (a run folder's exports name files relative to it)."""
+    from pathlib import Path
+
+    import cv2
+
+    out = Path(run_dir) / rel
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), cv2.cvtColor(np.ascontiguousarray(rgb, np.uint8), cv2.COLOR_RGB2BGR))
+    return rel

@@ -173,3 +173,11 @@ class EnhanceOutput:
 
     views: dict[str, dict[str, Node]]  # EnhancedView by kind (dehaze, dof, refocus), by view
     metrics: Node  # Metrics dehaze.*, dof.*, focus.*
+
+
+@dataclass(frozen=True)
+class SynthesizeOutput:
+    """``synthesize``: held-out views synthesised from the other views' colour and depth."""
+
+    views: dict[str, Node]  # SynthView by view name
+    metrics: Node | None = None  # Metrics synth.*

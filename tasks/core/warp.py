@@ -1,0 +1,564 @@
+"""New views from depth maps: depth-image-based rendering (DIBR) and multi-plane images (MPI).
+
+Pure functions over numpy arrays in the conventions of :mod:`tasks.core.geometry` (poses
+``cam_from_world`` (3, 4), our pixel centres, ``depth_z_m`` z-depth, NaN unknown).  Used by
+the ``synthesize`` stage (held-out and novel views) and meant for the next-frame prediction
+(MPIs warped by their homographies).
+
+A *source* (:class:`Source`) is one view: its colour image with the K of the image grid, its
+depth map with the K of the depth grid (the two may differ in size: the plane sweep may run
+on a smaller grid), and its pose.
+
+DIBR (:func:`dibr`), p' = K' G(T F(d(p) K^-1 p)):
+
+1. every source's depth map is forward-warped to the target camera
+   (:func:`forward_warp_depth`): each source pixel is lifted by its depth, moved to the target
+   frame and projected; it is splatted to the 2 x 2 target pixels around its position (so
+   that magnification up to 2x leaves no cracks) and a z-buffer keeps the nearest sample
+   per pixel (``np.minimum.at``); single-pixel cracks that remain are filled by the median of
+   their valid 3 x 3 neighbours;
+2. the sources' warped depths are merged per pixel (:func:`merge_depths`): the nearest depth
+   that at least two sources agree on within ``depth_tol`` (a lone near sample from one
+   source's noise is dropped), the nearest one where no two agree;
+3. each target pixel is lifted by the merged depth and its colour is fetched *backwards* from
+   every source (``cv2.remap``, bilinear) where that source sees the point (its own depth at
+   the projection agrees within ``depth_tol``): colours keep the sources' sharpness instead
+   of the blur of splatted colours (Mori et al. 2009, "View generation with 3D warping using
+   depth information for FTV", do the same: forward-warp depth, filter, backward-warp colour);
+4. the sources are blended per pixel by angle and distance to the target (:func:`view_weights`,
+   in the spirit of the unstructured lumigraph: w = 1 / (theta + rho + eps)^2, theta the angle
+   between the target's and the source's rays to the point, rho the distance of the camera
+   centres over the point's depth);
+5. pixels no source sees (disocclusions, the image border) are filled from their surroundings
+   (:func:`fill_holes`, push-pull), and reported as not covered.
+
+MPI (:func:`mpi`): Z planes uniform in inverse depth between the nearest and farthest depth
+of a source (:func:`mpi_plane_depths`); every pixel goes with alpha 1 to its nearest plane
+(:func:`build_mpi`); every plane is warped to the target by its homography
+H = K' (R + t n^T / d) K^-1 (:func:`plane_homography`, ``cv2.warpPerspective`` of the
+premultiplied colour and the alpha) and composited back to front with "over"
+(:func:`render_mpi`).  Several sources' MPIs are rendered each and blended as in DIBR, using
+the composited plane depth for the weights and the depth agreement.
+
+Hand-written: OpenCV has the image warps (remap, warpPerspective, inpaint) but no forward
+warping of depth with a z-buffer, no MPI and no view blending; open3d and pycolmap neither.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tasks.core.geometry import camera_center, check_pose
+
+
+@dataclass(frozen=True)
+class Source:
+    """One source view for synthesis.
+
+    ``rgb`` (H, W, 3) uint8 or float; ``K_image`` (3, 3) of its grid; ``depth_z_m`` (Hd, Wd)
+    float, NaN unknown; ``K_depth`` (3, 3) of the depth grid; ``cam_from_world`` (3, 4).
+    """
+
+    name: str
+    rgb: np.ndarray
+    K_image: np.ndarray
+    depth_z_m: np.ndarray
+    K_depth: np.ndarray
+    cam_from_world: np.ndarray
+
+
+def relative_pose(src_cam_from_world: np.ndarray, dst_cam_from_world: np.ndarray):
+    """(R (3, 3), t (3,)) of ``dst_from_src``: ``x_dst = R @ x_src + t``."""
+    a, b = check_pose(src_cam_from_world), check_pose(dst_cam_from_world)
+    R = b[:, :3] @ a[:, :3].T
+    t = b[:, 3] - R @ a[:, 3]
+    return R, t
+
+
+def _rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W, 3) float32 K^-1 [u, v, 1] for every pixel centre (z = 1)."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    Ki = np.linalg.inv(np.asarray(K, np.float64)).astype(np.float32)
+    return np.stack([u, v, np.ones_like(u)], axis=-1) @ Ki.T
+
+
+def _pixel_map(A: np.ndarray, width: int, height: int) -> tuple:
+    """The rows of ``A @ [u, v, 1]`` ((k, 3) ``A``) over the pixel grid, each (height, width)
+    float32."""
+    u = np.arange(width, dtype=np.float32)[None, :]
+    v = np.arange(height, dtype=np.float32)[:, None]
+    A = np.atleast_2d(np.asarray(A, np.float32))
+    return tuple(A[r, 0] * u + (A[r, 1] * v + A[r, 2]) for r in range(len(A)))
+
+
+def forward_warp_depth(
+    depth_z_m: np.ndarray,
+    K_src: np.ndarray,
+    src_cam_from_world: np.ndarray,
+    K_dst: np.ndarray,
+    dst_cam_from_world: np.ndarray,
+    width: int,
+    height: int,
+    fill_cracks: bool = True,
+) -> np.ndarray:
+    """The source depth map seen from the target camera: (height, width) float32 z-depth of
+    the target frame, NaN where nothing lands.
+
+    Each valid source pixel is splatted to the 2 x 2 target pixels around its projection;
+    the nearest sample wins (z-buffer).  ``fill_cracks``: invalid pixels with at least 5
+    valid 3 x 3 neighbours take their median (cracks of slightly more than 2x magnification).
+    In homogeneous target pixels p' = z (K' R K^-1) [u, v, 1] + K' t, so the per-pixel work is
+    a few multiply-adds (:func:`_pixel_map`).
+    """
+    z = np.asarray(depth_z_m, np.float32)
+    hs, ws = z.shape
+    R, t = relative_pose(src_cam_from_world, dst_cam_from_world)
+    Kd = np.asarray(K_dst, np.float64)
+    ax, ay, az = _pixel_map(Kd @ R @ np.linalg.inv(K_src), ws, hs)
+    b = (Kd @ t).astype(np.float32)
+    ok = np.isfinite(z) & (z > 0)
+    zf = z[ok]
+    pz = zf * az[ok] + b[2]
+    front = pz > 1e-6
+    zf, pz = zf[front], pz[front]
+    inv = 1.0 / pz
+    u = (zf * ax[ok][front] + b[0]) * inv
+    v = (zf * ay[ok][front] + b[1]) * inv
+    inside = (u > -1.0) & (u < width) & (v > -1.0) & (v < height)
+    u, v, pz = u[inside], v[inside], pz[inside]
+    # pad by one pixel on each side so that the 2 x 2 footprint needs no bounds checks
+    wp = width + 2
+    out = np.full((height + 2) * wp, np.inf, np.float32)
+    base = (np.floor(v).astype(np.int64) + 1) * wp + np.floor(u).astype(np.int64) + 1
+    for off in (0, 1, wp, wp + 1):
+        np.minimum.at(out, base + off, pz)
+    out = out.reshape(height + 2, wp)[1:-1, 1:-1].copy()
+    out[np.isinf(out)] = np.nan
+    if fill_cracks:
+        out = _fill_cracks(out)
+    return out
+
+
+def _fill_cracks(z: np.ndarray, min_valid: int = 5) -> np.ndarray:
+    """Invalid pixels with at least ``min_valid`` valid 3 x 3 neighbours take their median."""
+    import cv2
+
+    hole = ~np.isfinite(z)
+    count = cv2.boxFilter((~hole).astype(np.float32), -1, (3, 3), normalize=False,
+                          borderType=cv2.BORDER_CONSTANT)  # fmt: skip
+    take = hole & (count >= min_valid - 0.5)
+    if not take.any():
+        return z
+    h, w = z.shape
+    ys, xs = np.nonzero(take)
+    pad = np.pad(z, 1, constant_values=np.nan)
+    nb = np.stack([pad[ys + dy, xs + dx] for dy in range(3) for dx in range(3)])
+    out = z.copy()
+    out[ys, xs] = np.nanmedian(nb, axis=0)
+    return out
+
+
+def agree(z: np.ndarray, z_ref: np.ndarray, depth_tol: float, inv_tol: float = 0.0):
+    """Whether depths ``z`` agree with ``z_ref``: |z - z_ref| <= depth_tol z_ref + inv_tol
+    z_ref^2 (a relative tolerance plus one in inverse depth, e.g. an MPI's plane step)."""
+    with np.errstate(invalid="ignore"):
+        return np.abs(z - z_ref) <= z_ref * (depth_tol + inv_tol * z_ref)
+
+
+def merge_depths(warped: np.ndarray, depth_tol: float, inv_tol: float = 0.0) -> np.ndarray:
+    """(k, H, W) warped depths of k sources (NaN: none) to one (H, W) target depth.
+
+    Per pixel: the nearest depth that at least two sources agree on (:func:`agree`); where no
+    two agree, the nearest one; NaN where no source has one.
+    """
+    z = np.asarray(warped, np.float32)
+    if z.ndim != 3:
+        raise ValueError(f"{z.shape=} but expected (k, H, W)")
+    zs = np.sort(np.where(np.isfinite(z), z, np.inf), axis=0)  # nearest first, inf last
+    if len(zs) == 1:
+        out = zs[0]
+    else:
+        count = np.zeros(zs.shape, np.int16)
+        for i in range(len(zs)):  # inf - inf (neither has a depth) is NaN: no agreement
+            count[i] = agree(zs, zs[i], depth_tol, inv_tol).sum(axis=0)
+        count[~np.isfinite(zs)] = 0
+        supported = count >= 2
+        first = np.argmax(supported, axis=0)
+        pick = np.where(supported.any(axis=0), first, 0)
+        out = np.take_along_axis(zs, pick[None], axis=0)[0]
+    out = out.astype(np.float32)
+    out[~np.isfinite(out)] = np.nan
+    return out
+
+
+def backward_colour(
+    source: Source,
+    target_depth_z_m: np.ndarray,
+    K_dst: np.ndarray,
+    dst_cam_from_world: np.ndarray,
+    depth_tol: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Colours of the target pixels fetched from one source where it sees them.
+
+    Returns ``(rgb (H, W, 3) of the source's dtype, visible (H, W) bool)``:
+    the target pixel lifted by ``target_depth_z_m`` projects inside the source image, in
+    front of it, and the source's own depth there agrees within ``depth_tol`` (relative).
+    """
+    import cv2
+
+    zt = np.asarray(target_depth_z_m, np.float32)
+    h, w = zt.shape
+    R, t = relative_pose(dst_cam_from_world, source.cam_from_world)  # src_from_dst
+    ax, ay, az = _pixel_map(R @ np.linalg.inv(K_dst), w, h)
+    t32 = t.astype(np.float32)
+    zs = zt * az + t32[2]
+    valid = zs > 1e-6  # False where zt is NaN
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv = np.where(valid, 1.0 / zs, np.float32(np.nan))
+        xn = (zt * ax + t32[0]) * inv
+        yn = (zt * ay + t32[1]) * inv
+    rgb = np.asarray(source.rgb)
+    ds = np.asarray(source.depth_z_m, np.float32)
+    Ki, Kd = np.asarray(source.K_image), np.asarray(source.K_depth)
+
+    def pixels(Kx):
+        u = (Kx[0, 0] * xn + Kx[0, 1] * yn + Kx[0, 2]).astype(np.float32)
+        v = (Kx[1, 1] * yn + Kx[1, 2]).astype(np.float32)
+        u[~valid] = -10.0  # outside: remap's border
+        v[~valid] = -10.0
+        return u, v
+
+    ud, vd = pixels(Kd)
+    same_grid = ds.shape == rgb.shape[:2] and np.allclose(Kd, Ki)
+    ui, vi = (ud, vd) if same_grid else pixels(Ki)
+    # the source's depth at the projection: nearest (no mixing across depth edges); 0 outside
+    d_at = cv2.remap(
+        np.nan_to_num(ds, nan=0.0), ud, vd, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0.0,
+    )  # fmt: skip
+    with np.errstate(invalid="ignore"):
+        valid &= (d_at > 0) & (np.abs(zs - d_at) <= depth_tol * d_at)
+    col = cv2.remap(np.ascontiguousarray(rgb), ui, vi, cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+    col[~valid] = 0
+    return col, valid
+
+
+def view_weights(
+    target_depth_z_m: np.ndarray,
+    K_dst: np.ndarray,
+    dst_cam_from_world: np.ndarray,
+    source_cam_from_world: np.ndarray,
+    eps: float = 1e-3,
+    step: int = 4,
+) -> np.ndarray:
+    """(H, W) float32 blending weight of one source for the target's pixels lifted by their
+    depth: 1 / (theta + rho + eps)^2, theta the angle (rad) between the rays from the target
+    and the source centres to the point, rho the distance of the two centres over the point's
+    distance from the target.  The weights vary slowly: they are computed on every ``step``-th
+    pixel (unknown depths there take the median depth) and interpolated."""
+    import cv2
+
+    zt = np.asarray(target_depth_z_m, np.float32)
+    h, w = zt.shape
+    zc = zt[::step, ::step]
+    known = np.isfinite(zc)
+    if not known.any():
+        return np.zeros((h, w), np.float32)
+    zc = np.where(known, zc, np.median(zc[known]))
+    Kc = np.array(K_dst, np.float64, copy=True)
+    Kc[:2] /= step  # pixel (i, j) of the coarse grid is (step i, step j) of the full one
+    rx, ry, rz = _pixel_map(np.linalg.inv(Kc), zc.shape[1], zc.shape[0])
+    pose = check_pose(dst_cam_from_world)
+    c = (pose[:, :3] @ camera_center(source_cam_from_world) + pose[:, 3]).astype(np.float32)
+    ax, ay, az = zc * rx, zc * ry, zc * rz  # the point, target frame (its centre at 0)
+    bx, by, bz = ax - c[0], ay - c[1], az - c[2]
+    na = np.sqrt(ax * ax + ay * ay + az * az)
+    nb = np.sqrt(bx * bx + by * by + bz * bz)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cosang = np.clip((ax * bx + ay * by + az * bz) / (na * nb), -1.0, 1.0)
+        theta = np.arccos(cosang)
+        rho = float(np.linalg.norm(c)) / na
+        weight = 1.0 / (theta + rho + eps) ** 2
+    weight = np.nan_to_num(weight, nan=0.0, posinf=0.0).astype(np.float32)
+    return cv2.resize(weight, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def fill_holes(rgb: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 with the pixels outside ``covered`` filled from their surroundings by
+    push-pull (Gortler et al. 1996): the covered pixels are averaged down an image pyramid
+    (``cv2.resize`` INTER_AREA of colour times coverage, and of coverage), then every level,
+    from the coarsest, fills what the finer one lacks (blended by how much of each pixel the
+    finer level covers).  O(pixels), where ``cv2.inpaint`` grows with the holes' area (0.2 s
+    for a 10 % hole at 640 x 480).  Covered pixels are kept; nothing covered: black.
+    """
+    import cv2
+
+    img = np.ascontiguousarray(rgb, np.uint8)
+    if covered.all() or not covered.any():
+        return img.copy()
+    w0 = covered.astype(np.float32)
+    levels = [(img.astype(np.float32) * w0[..., None], w0)]
+    while min(levels[-1][1].shape) > 1:
+        c, w = levels[-1]
+        size = ((c.shape[1] + 1) // 2, (c.shape[0] + 1) // 2)
+        levels.append((cv2.resize(c, size, interpolation=cv2.INTER_AREA),
+                       cv2.resize(w, size, interpolation=cv2.INTER_AREA)))  # fmt: skip
+
+    def normalised(c, w):
+        return c / np.maximum(w, 1e-6)[..., None]
+
+    fill = normalised(*levels[-1])
+    for c, w in reversed(levels[:-1]):
+        up = cv2.resize(fill, (c.shape[1], c.shape[0]), interpolation=cv2.INTER_LINEAR)
+        a = np.minimum(w * 4.0, 1.0)[..., None]  # a quarter covered is enough to trust
+        fill = a * normalised(c, w) + (1.0 - a) * up
+    out = img.copy()
+    hole = ~covered
+    out[hole] = np.clip(np.rint(fill[hole]), 0, 255).astype(np.uint8)
+    return out
+
+
+def blend(colours: list[np.ndarray], weights: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean of per-source colours: ``(rgb (H, W, 3) uint8, covered (H, W) bool)``;
+    ``weights`` are 0 where a source does not see the pixel."""
+    W = np.stack(weights)  # (k, H, W)
+    total = W.sum(axis=0)
+    covered = total > 0
+    acc = np.zeros(colours[0].shape, np.float32)
+    for c, w in zip(colours, weights, strict=True):
+        acc += c.astype(np.float32) * w[..., None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(covered[..., None], acc / total[..., None], 0.0)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8), covered
+
+
+@dataclass
+class Synthesised:
+    """A synthesised view: ``rgb`` (H, W, 3) uint8 holes filled, ``covered`` (H, W) bool
+    (pixels some source saw), ``depth_z_m`` (H, W) float32 target depth (NaN unknown)."""
+
+    rgb: np.ndarray
+    covered: np.ndarray
+    depth_z_m: np.ndarray
+
+
+def dibr(
+    sources: list[Source],
+    K_dst: np.ndarray,
+    dst_cam_from_world: np.ndarray,
+    width: int,
+    height: int,
+    depth_tol: float = 0.02,
+) -> Synthesised:
+    """Depth-image-based rendering of the target camera from ``sources`` (module doc)."""
+    if not sources:
+        raise ValueError("dibr needs at least one source view")
+    warped = np.stack(
+        [
+            forward_warp_depth(
+                s.depth_z_m, s.K_depth, s.cam_from_world, K_dst, dst_cam_from_world, width, height
+            )  # fmt: skip
+            for s in sources
+        ]
+    )
+    zt = merge_depths(warped, depth_tol)
+    colours, weights = [], []
+    for s in sources:
+        col, vis = backward_colour(s, zt, K_dst, dst_cam_from_world, depth_tol)
+        colours.append(col)
+        vw = view_weights(zt, K_dst, dst_cam_from_world, s.cam_from_world)
+        weights.append(np.where(vis, vw, 0.0))
+    rgb, covered = blend(colours, weights)
+    return Synthesised(fill_holes(rgb, covered), covered, zt)
+
+
+# ------------------------------------------------------------------------------------------
+# Multi-plane images
+# ------------------------------------------------------------------------------------------
+
+
+def mpi_plane_depths(near_m: float, far_m: float, n_planes: int) -> np.ndarray:
+    """(n_planes,) float64 depths uniform in inverse depth, far to near (compositing order)."""
+    if not (0 < near_m < far_m) or n_planes < 2:
+        raise ValueError(f"{near_m=}, {far_m=}, {n_planes=}: need 0 < near < far, >= 2 planes")
+    inv = np.linspace(1.0 / far_m, 1.0 / near_m, int(n_planes))
+    return 1.0 / inv
+
+
+def plane_homography(
+    K_src: np.ndarray, K_dst: np.ndarray, R: np.ndarray, t: np.ndarray, depth_m: float
+) -> np.ndarray:
+    """(3, 3) homography taking source pixels on the fronto-parallel plane z = ``depth_m`` of
+    the source frame to the target's: H = K_dst (R + t n^T / d) K_src^-1, n = (0, 0, 1),
+    (R, t) = ``dst_from_src``."""
+    n = np.array([0.0, 0.0, 1.0])
+    H = np.asarray(K_dst) @ (R + np.outer(t, n) / float(depth_m)) @ np.linalg.inv(K_src)
+    return H / H[2, 2]
+
+
+def depth_on_image_grid(
+    depth_z_m: np.ndarray, K_depth: np.ndarray, K_image: np.ndarray, width: int, height: int
+) -> np.ndarray:
+    """A depth map resampled (nearest) onto the image grid of the same camera."""
+    import cv2
+
+    d = np.asarray(depth_z_m, np.float32)
+    if d.shape == (height, width) and np.allclose(K_depth, K_image):
+        return d
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    Ki, Kd = np.asarray(K_image, np.float64), np.asarray(K_depth, np.float64)
+    xn = (u - Ki[0, 2]) / Ki[0, 0]
+    yn = (v - Ki[1, 2]) / Ki[1, 1]
+    ud = (Kd[0, 0] * xn + Kd[0, 2]).astype(np.float32)
+    vd = (Kd[1, 1] * yn + Kd[1, 2]).astype(np.float32)
+    return cv2.remap(d, ud, vd, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=float("nan"))  # fmt: skip
+
+
+def build_mpi(depth_z_m: np.ndarray, plane_depths: np.ndarray) -> np.ndarray:
+    """(H, W) int16 plane index of every pixel (nearest plane in inverse depth), -1 where the
+    depth is unknown; ``plane_depths`` as :func:`mpi_plane_depths` gives them (far to near,
+    i.e. inverse depth increasing)."""
+    d = np.asarray(depth_z_m, np.float64)
+    inv_planes = 1.0 / np.asarray(plane_depths, np.float64)
+    if np.any(np.diff(inv_planes) <= 0):
+        raise ValueError("plane_depths must go from far to near")
+    ok = np.isfinite(d) & (d > 0)
+    idx = np.full(d.shape, -1, np.int16)
+    mid = 0.5 * (inv_planes[1:] + inv_planes[:-1])
+    idx[ok] = np.searchsorted(mid, 1.0 / d[ok]).astype(np.int16)
+    return idx
+
+
+def _translation(dx: float, dy: float) -> np.ndarray:
+    return np.array([[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]])
+
+
+def _target_box(H: np.ndarray, x0, y0, x1, y1, width, height):
+    """Target pixel box (tx0, ty0, tx1, ty1), inclusive, of the source box warped by ``H``
+    (one pixel of margin); the whole image when a corner falls behind the camera."""
+    corners = np.array([[x0 - 1, y0 - 1, 1], [x1 + 1, y0 - 1, 1], [x0 - 1, y1 + 1, 1],
+                        [x1 + 1, y1 + 1, 1]], np.float64) @ H.T  # fmt: skip
+    if np.any(corners[:, 2] <= 1e-9):
+        return 0, 0, width - 1, height - 1
+    xy = corners[:, :2] / corners[:, 2:]
+    tx0, ty0 = np.floor(xy.min(axis=0)).astype(int) - 1
+    tx1, ty1 = np.ceil(xy.max(axis=0)).astype(int) + 1
+    return max(tx0, 0), max(ty0, 0), min(tx1, width - 1), min(ty1, height - 1)
+
+
+def render_mpi(
+    rgb: np.ndarray,
+    plane_index: np.ndarray,
+    plane_depths: np.ndarray,
+    K_src: np.ndarray,
+    src_cam_from_world: np.ndarray,
+    K_dst: np.ndarray,
+    dst_cam_from_world: np.ndarray,
+    width: int,
+    height: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One source's MPI composited at the target camera, back to front with "over".
+
+    ``rgb`` (H, W, 3) and ``plane_index`` (H, W) on the same grid (K ``K_src``).  Returns
+    ``(rgb (height, width, 3) float32, alpha (height, width) float32, depth (height, width)
+    float32)``: premultiplied colour, alpha, and the composited plane depth in the target
+    frame (NaN where alpha is 0).  Each plane is warped only over the box its pixels cover.
+    """
+    import cv2
+
+    R, t = relative_pose(src_cam_from_world, dst_cam_from_world)
+    # the plane z_src = d in the target frame: n . X = d + n . t with n = R e_z; the target
+    # ray through a pixel, X = z (K'^-1 [u, v, 1]), meets it at z = (d + n . t) / (n . ray)
+    n_dst = R[:, 2]
+    denom = _pixel_map(n_dst @ np.linalg.inv(K_dst), width, height)[0]
+    offset = float(n_dst @ t)
+    col = np.ascontiguousarray(rgb, np.float32)
+    acc = np.zeros((height, width, 3), np.float32)
+    alpha = np.zeros((height, width), np.float32)
+    zacc = np.zeros((height, width), np.float32)
+    for i in range(len(plane_depths)):  # far to near
+        on = plane_index == i
+        rows, cols = np.flatnonzero(on.any(axis=1)), np.flatnonzero(on.any(axis=0))
+        if rows.size == 0:
+            continue
+        y0, y1, x0, x1 = rows[0], rows[-1], cols[0], cols[-1]
+        m = on[y0 : y1 + 1, x0 : x1 + 1, None].astype(np.float32)
+        rgba = np.concatenate([col[y0 : y1 + 1, x0 : x1 + 1] * m, m], axis=2)
+        H = plane_homography(K_src, K_dst, R, t, float(plane_depths[i]))
+        tx0, ty0, tx1, ty1 = _target_box(H, x0, y0, x1, y1, width, height)
+        if tx1 < tx0 or ty1 < ty0:
+            continue
+        Hc = _translation(-tx0, -ty0) @ H @ _translation(x0, y0)
+        warped = cv2.warpPerspective(
+            rgba, Hc, (int(tx1 - tx0 + 1), int(ty1 - ty0 + 1)), flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0),
+        )  # fmt: skip
+        box = (slice(ty0, ty1 + 1), slice(tx0, tx1 + 1))
+        a = np.clip(warped[..., 3], 0.0, 1.0)
+        keep = 1.0 - a
+        with np.errstate(invalid="ignore", divide="ignore"):
+            z_plane = (float(plane_depths[i]) + offset) / denom[box]
+        acc[box] = warped[..., :3] + acc[box] * keep[..., None]
+        zacc[box] = a * np.nan_to_num(z_plane, nan=0.0, posinf=0.0, neginf=0.0) + zacc[box] * keep
+        alpha[box] = a + alpha[box] * keep
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth = np.where(alpha > 1e-3, zacc / alpha, np.nan).astype(np.float32)
+    return acc, alpha, depth
+
+
+def mpi(
+    sources: list[Source],
+    K_dst: np.ndarray,
+    dst_cam_from_world: np.ndarray,
+    width: int,
+    height: int,
+    n_planes: int = 32,
+    depth_tol: float = 0.02,
+    min_alpha: float = 0.5,
+) -> Synthesised:
+    """Multi-plane-image rendering of the target camera from ``sources`` (module doc).
+
+    Each source gets its own MPI (planes between its own nearest and farthest depth, 1st and
+    99th percentiles); a pixel counts as covered by a source where the source's composited
+    alpha is at least ``min_alpha``; sources are blended as in :func:`dibr`, those whose plane
+    depth agrees with the merged one within ``depth_tol`` plus one plane step (:func:`agree`).
+    """
+    if not sources:
+        raise ValueError("mpi needs at least one source view")
+    colours, depths, steps, used = [], [], [], []
+    for s in sources:
+        hi, wi = np.asarray(s.rgb).shape[:2]
+        d = depth_on_image_grid(s.depth_z_m, s.K_depth, s.K_image, wi, hi)
+        finite = d[np.isfinite(d) & (d > 0)]
+        if finite.size < 16:
+            continue
+        near, far = np.percentile(finite, [1, 99])
+        far = max(far, near * 1.001)
+        planes = mpi_plane_depths(float(near), float(far), n_planes)
+        idx = build_mpi(d, planes)
+        acc, a, z = render_mpi(
+            s.rgb, idx, planes, s.K_image, s.cam_from_world, K_dst, dst_cam_from_world, width,
+            height,
+        )  # fmt: skip
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = np.where(a[..., None] > 1e-3, acc / a[..., None], 0.0)
+        colours.append(c.astype(np.float32))
+        used.append(s)
+        depths.append(np.where(a >= min_alpha, z, np.nan))
+        steps.append(float((1.0 / near - 1.0 / far) / (n_planes - 1)))  # inverse depth
+    if not colours:
+        z = np.full((height, width), np.nan, np.float32)
+        return Synthesised(np.zeros((height, width, 3), np.uint8), np.isfinite(z), z)
+    step = max(steps)
+    zt = merge_depths(np.stack(depths), depth_tol, step)
+    weights = []
+    for s, z in zip(used, depths, strict=True):
+        same = np.isfinite(z) & agree(z, zt, depth_tol, step)
+        vw = view_weights(zt, K_dst, dst_cam_from_world, s.cam_from_world)
+        weights.append(np.where(same, vw, 0.0))
+    rgb, covered = blend(colours, weights)
+    return Synthesised(fill_holes(rgb, covered), covered, zt)

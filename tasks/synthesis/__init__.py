@@ -1,0 +1,1 @@
+"""Synthesis phase: new views of the scene from depth maps (``synthesize``)."""
