@@ -84,6 +84,17 @@ BASES = {
     "indoor_mpi": ["+experiment=indoor", *SMALL_INDOOR, "synthesize=mpi"],
     "redwood": ["+experiment=redwood_tsdf"],
     "indoor_tsdf": ["dataset=indoor", "~sfm", "fuse=tsdf"],
+    # the camera array (tests/test_array.py runs the same graph end to end)
+    "array": [
+        "dataset=array",
+        "dataset.width=160",
+        "dataset.height=120",
+        "sfm=known_poses",
+        "views=default",
+        "densify=multibaseline",
+        "fuse=depth",
+        "views.holdout=[between_0,between_1,outside_0,outside_1]",
+    ],
     "middlebury": [
         "dataset=stereo",
         f"dataset.path={DATA / 'middlebury_stereo'}",
@@ -122,6 +133,8 @@ OPTION_BASE = {
     ("enhance", "refocus"): "outdoor_refocus",
     ("synthesize", "dibr"): "indoor_dibr",
     ("synthesize", "mpi"): "indoor_mpi",
+    ("dataset", "array"): "array",
+    ("densify", "multibaseline"): "array",
 }
 NEEDS_DATA = {
     "temple": "temple_ring",
@@ -190,6 +203,10 @@ ALTERNATIVES = {
     "synthesize.depth": "ground_truth",
     "synthesize.ssim_window": 9,
     "synthesize.without_holdout": "skip",  # the base holds views out: skip changes nothing
+    "dataset.heldout_between": [[0.5, 0.5], [3.5, 3.5]],
+    "dataset.heldout_outside": [[2.0, 5.0], [5.0, 2.0]],
+    "densify.occlusion": "sides",
+    "densify.subpixel": "parabola",
 }
 TOGETHER = {"dataset.intrinsics"}
 # Not a key ingredient by design: the data folder (its files' contents are; moving it keeps

@@ -648,7 +648,7 @@ PlanesweepDensifyConfig = schema(
 CONFIGS = {("densify", "planesweep"): PlanesweepDensifyConfig}
 
 
-def _view_inputs(model: SparseModel, image: ImageArtifact):
+def view_inputs(model: SparseModel, image: ImageArtifact):
     try:
         i = list(model.names).index(image.name)
     except ValueError:
@@ -689,8 +689,8 @@ def _depth_task(
 ) -> DepthMap:
     """One reference view's depth map; planner data: ``ref``, ``sources`` (names),
     ``depth_min`` / ``depth_max`` (the view's z range) and the selection's roi, if any."""
-    rgb, K, pose = _view_inputs(model, ref)
-    srcs = [_view_inputs(model, im) for im in sources]
+    rgb, K, pose = view_inputs(model, ref)
+    srcs = [view_inputs(model, im) for im in sources]
     roi = None
     if "roi_from_model" in params:
         roi = (
