@@ -1,0 +1,24 @@
+# @package _global_
+# The built-in array scene (dataset=array: the indoor room seen by a rectified 5 x 5 grid of
+# cameras 4 cm apart, poses known as for a calibrated rig) through the whole pipeline:
+# multi-baseline depth per grid view, fusion, Poisson, MRF texture, and the 4 held-out cameras
+# (2 between grid positions, 2 beside the grid) rendered from the textured mesh
+# (evaluate=heldout) and synthesised from the grid views' colour and depth (synthesize=dibr):
+#   python -m pipeline +experiment=array
+#   python -m pipeline +experiment=array synthesize=mpi                 # multi-plane images
+#   python -m pipeline +experiment=array synthesize.depth=ground_truth  # with perfect depth
+defaults:
+  - override /dataset: array
+  - override /sfm: known_poses
+  - override /views: default
+  - override /densify: multibaseline
+  - override /fuse: depth
+  - override /mesh: poisson
+  - override /texture: mrf
+  - override /evaluate: heldout
+  - override /synthesize: dibr
+
+views:
+  holdout: [between_0, between_1, outside_0, outside_1]
+
+experiment: array
