@@ -53,8 +53,8 @@ def main() -> None:
     out = Path(args.out or f"/tmp/array_views_{int(time.time())}")
     base = ["+experiment=array", "densify.max_steps=4"]
     # the renders first, so that every pattern's time leaves them out
-    run_pipeline(["+experiment=array", *args.extra, "~densify", "~fuse", "~mesh", "~texture", "~evaluate",
-                  "~synthesize", f"hydra.run.dir={out / 'renders'}"])  # fmt: skip
+    later = ["~densify", "~fuse", "~mesh", "~texture", "~evaluate", "~synthesize"]
+    run_pipeline(["+experiment=array", *args.extra, *later, f"hydra.run.dir={out / 'renders'}"])
     rows = []
     for n, names in PATTERNS.items():
         subset = "all" if names is None else "[" + ",".join(names) + "]"

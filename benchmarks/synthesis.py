@@ -47,8 +47,8 @@ def main() -> None:
         )
         m = json.loads((run_dir / "metrics.json").read_text())
         if k == 0 and "heldout.psnr" in m:
-            rows.append(("textured mesh (mrf)", m["heldout.psnr"], m["heldout.ssim"],
-                         m["heldout.coverage"], m["heldout.psnr_mesh"], float("nan"), None))  # fmt: skip
+            mesh = ("heldout.psnr", "heldout.ssim", "heldout.coverage", "heldout.psnr_mesh")
+            rows.append(("textured mesh (mrf)", *(m[key] for key in mesh), float("nan"), None))
         rows.append((name, m["synth.psnr_db"], m["synth.ssim"], m["synth.coverage"],
                      m["synth.psnr_filled_db"], m["synth.seconds"], seconds))  # fmt: skip
     head = ["method", "dB covered", "SSIM", "coverage", "dB all", "s / view", "run s"]

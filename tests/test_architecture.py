@@ -15,7 +15,16 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-STAGE_PACKAGES = ("datasets", "sparse", "dense", "fusion", "surface", "analysis", "enhance", "synthesis")
+STAGE_PACKAGES = (
+    "datasets",
+    "sparse",
+    "dense",
+    "fusion",
+    "surface",
+    "analysis",
+    "enhance",
+    "synthesis",
+)
 SHARED_PACKAGES = ("core", "io")
 
 
