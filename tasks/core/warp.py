@@ -13,10 +13,11 @@ DIBR (:func:`dibr`), p' = K' G(T F(d(p) K^-1 p)):
 
 1. every source's depth map is forward-warped to the target camera
    (:func:`forward_warp_depth`): each source pixel is lifted by its depth, moved to the target
-   frame and projected; it is splatted to the 2 x 2 target pixels around its position (so
-   that magnification up to 2x leaves no cracks) and a z-buffer keeps the nearest sample
-   per pixel (``np.minimum.at``); single-pixel cracks that remain are filled by the median of
-   their valid 3 x 3 neighbours;
+   frame and projected to its nearest pixel, a z-buffer keeping the nearest sample per pixel
+   (``np.minimum.at``); pixels no sample hit take the nearest sample whose 2 x 2 footprint
+   covers them (magnification up to 2x leaves no cracks, and the foreground does not grow
+   over the background at depth edges); single-pixel cracks that remain are filled by the
+   median of their valid 3 x 3 neighbours;
 2. the sources' warped depths are merged per pixel (:func:`merge_depths`): the nearest depth
    that at least two sources agree on within ``depth_tol`` (a lone near sample from one
    source's noise is dropped), the nearest one where no two agree;
@@ -106,9 +107,11 @@ def forward_warp_depth(
     """The source depth map seen from the target camera: (height, width) float32 z-depth of
     the target frame, NaN where nothing lands.
 
-    Each valid source pixel is splatted to the 2 x 2 target pixels around its projection;
-    the nearest sample wins (z-buffer).  ``fill_cracks``: invalid pixels with at least 5
-    valid 3 x 3 neighbours take their median (cracks of slightly more than 2x magnification).
+    Each valid source pixel lands on its nearest target pixel, the nearest sample winning
+    (z-buffer); target pixels no sample hit take the nearest sample whose 2 x 2 footprint
+    around its projection covers them (cracks of magnification).  ``fill_cracks``: invalid
+    pixels with at least 5 valid 3 x 3 neighbours take their median (cracks of slightly more
+    than 2x magnification).
     In homogeneous target pixels p' = z (K' R K^-1) [u, v, 1] + K' t, so the per-pixel work is
     a few multiply-adds (:func:`_pixel_map`).
     """
@@ -130,10 +133,17 @@ def forward_warp_depth(
     u, v, pz = u[inside], v[inside], pz[inside]
     # pad by one pixel on each side so that the 2 x 2 footprint needs no bounds checks
     wp = width + 2
-    out = np.full((height + 2) * wp, np.inf, np.float32)
+    near = np.full((height + 2) * wp, np.inf, np.float32)  # each sample at its nearest pixel
+    np.minimum.at(
+        near, (np.rint(v).astype(np.int64) + 1) * wp + np.rint(u).astype(np.int64) + 1, pz
+    )
+    splat = np.full((height + 2) * wp, np.inf, np.float32)  # and over its 2 x 2 footprint
     base = (np.floor(v).astype(np.int64) + 1) * wp + np.floor(u).astype(np.int64) + 1
     for off in (0, 1, wp, wp + 1):
-        np.minimum.at(out, base + off, pz)
+        np.minimum.at(splat, base + off, pz)
+    # the footprint only fills what no sample hit: it would grow the foreground by a pixel
+    # over the background at every depth edge
+    out = np.where(np.isfinite(near), near, splat)
     out = out.reshape(height + 2, wp)[1:-1, 1:-1].copy()
     out[np.isinf(out)] = np.nan
     if fill_cracks:

@@ -58,7 +58,7 @@ COMMON_PARAMS: dict = {
 DIBR_PARAMS: dict = dict(COMMON_PARAMS)
 MPI_PARAMS: dict = {**COMMON_PARAMS, "n_planes": 32, "min_alpha": 0.5}
 VIEW_KEYS = ("depth", "n_sources", "depth_tol", "ssim_window", "error_gain")
-VERSION = {"dibr": "1", "mpi": "1", "metrics": "1"}
+VERSION = {"dibr": "2", "mpi": "1", "metrics": "1"}
 
 
 @dataclass
