@@ -78,13 +78,6 @@ def relative_pose(src_cam_from_world: np.ndarray, dst_cam_from_world: np.ndarray
     return R, t
 
 
-def _rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """(H, W, 3) float32 K^-1 [u, v, 1] for every pixel centre (z = 1)."""
-    u, v = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
-    Ki = np.linalg.inv(np.asarray(K, np.float64)).astype(np.float32)
-    return np.stack([u, v, np.ones_like(u)], axis=-1) @ Ki.T
-
-
 def _pixel_map(A: np.ndarray, width: int, height: int) -> tuple:
     """The rows of ``A @ [u, v, 1]`` ((k, 3) ``A``) over the pixel grid, each (height, width)
     float32."""
