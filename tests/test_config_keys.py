@@ -28,6 +28,7 @@ from pipeline.runner import run_graph
 from pipeline.store import Store
 from tests.conftest import DATA, shared_cache
 from tests.tasks.planning import other_value
+from tests.test_array import E2E as ARRAY_E2E
 
 pytestmark = pytest.mark.slow
 
@@ -84,17 +85,8 @@ BASES = {
     "indoor_mpi": ["+experiment=indoor", *SMALL_INDOOR, "synthesize=mpi"],
     "redwood": ["+experiment=redwood_tsdf"],
     "indoor_tsdf": ["dataset=indoor", "~sfm", "fuse=tsdf"],
-    # the camera array (tests/test_array.py runs the same graph end to end)
-    "array": [
-        "dataset=array",
-        "dataset.width=160",
-        "dataset.height=120",
-        "sfm=known_poses",
-        "views=default",
-        "densify=multibaseline",
-        "fuse=depth",
-        "views.holdout=[between_0,between_1,outside_0,outside_1]",
-    ],
+    # the camera array: the graph tests/test_array.py runs end to end
+    "array": ARRAY_E2E,
     "middlebury": [
         "dataset=stereo",
         f"dataset.path={DATA / 'middlebury_stereo'}",
