@@ -30,7 +30,9 @@ for array cameras"):
    taken silently).  A reference view's neighbours are the used views whose centre, in the
    reference camera frame, lies along its image rows (``left`` / ``right``: |b_y| <=
    ``max_off_axis`` |b|) or columns (``up`` / ``down``) within ``max_steps`` grid steps (the
-   grid step: the median distance of a view to its nearest other view).
+   grid step: the median distance of a used view to its nearest other one), the nearest
+   ``neighbours_per_side`` on each side: on the full 5 x 5 grid the views within two
+   positions, on a subset of it (``views=array``) the nearest chosen views, however far.
 2. Hypotheses: inverse depths rho uniform between 1 / far and 1 / near of the view's range,
    spaced so that the largest neighbour baseline moves ``disparity_step_px`` per step.  For
    neighbour n with centre ``b`` (reference frame) and a fronto-parallel plane at inverse
@@ -78,8 +80,10 @@ for array cameras"):
    (masked window sums with ``cv2.filter2D``), to camera-frame normals by
    :func:`tasks.dense.planesweep.normals_from_inverse_depth`.
 
-Hand-written here (numpy / OpenCV primitives): the neighbour search, the hypotheses and
-warps, the cost and its aggregation, the sub-step fit, the checks and the plane fit.  Reused:
+Hand-written (numpy / OpenCV primitives): the neighbour search, the hypotheses and warps, the
+cost and its aggregation, the sub-step fit and the uniqueness (steps 1-6) in
+:mod:`tasks.core.multibaseline` (``views=array`` runs them too); here, the checks and the
+plane fit.  Reused:
 image inputs and depth pictures from :mod:`tasks.dense.planesweep`, the scores of
 :func:`tasks.core.evaluation.depth_errors` and :func:`tasks.dense.stereo.disparity_metrics`.
 Frames and pixels: :mod:`tasks.core.geometry` (``cam_from_world`` (3, 4), x right y down z
@@ -89,8 +93,6 @@ forward, OpenCV pixel centres, z-depth).
 from __future__ import annotations
 
 import logging
-import math
-import time
 from collections.abc import Sequence
 
 import cv2
@@ -107,10 +109,17 @@ from tasks.core.artifacts import (
     ViewSelection,
 )
 from tasks.core.evaluation import depth_errors, model_to_world_similarity
-from tasks.core.geometry import backproject_map, camera_center, rotation_angle_deg
-from tasks.core.image import to_gray
+from tasks.core.geometry import backproject_map, camera_center
+from tasks.core.multibaseline import (
+    MATCHING_DEFAULTS,
+    array_inverse_depth,
+    array_neighbours,
+    check_neighbours,
+    grid_step,
+    nearest_per_side,
+)
 from tasks.core.outputs import DensifyOutput
-from tasks.core.roi import points_in_box, roi_params
+from tasks.core.roi import roi_params
 from tasks.dense.planesweep import export_depth_images, normals_from_inverse_depth, view_inputs
 from tasks.dense.stereo import disparity_metrics
 
@@ -118,20 +127,15 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PARAMS: dict = {
     # --- the array ------------------------------------------------------------------------
-    "max_steps": 2,  # neighbours along the rows and columns up to this many grid steps away
+    "max_steps": 4,  # neighbours along the rows and columns up to this many grid steps away
+    # of those, the nearest this many on each side (left, right, up, down) of the view: on the
+    # full 5 x 5 grid the views within 2 steps; on a sparse subset (views=array) the nearest
+    # chosen ones, however far
+    "neighbours_per_side": 2,
     "max_rotation_deg": 0.5,  # views rotated more than this relative to each other: InputError
     "max_off_axis": 0.1,  # a neighbour is on a row (column) when |b_y| (|b_x|) <= this * |b|
-    # --- matching -------------------------------------------------------------------------
-    "window": 0,  # side of the box of the window cost, pixels (odd); 0: auto_window (13 at 640)
-    "gradient_weight": 0.15,  # weight of the gradient terms of the pixel cost
-    "truncate": 0.05,  # each term of the pixel cost is clipped at this (grey levels 0..1)
-    "occlusion": "best_half",  # best_half | sides | all (module docstring, step 4)
-    "disparity_step_px": 1.0,  # hypothesis spacing in pixels of the largest baseline
-    "max_hypotheses": 256,  # more would be needed: the spacing is widened to this many
-    "subpixel": "equiangular",  # equiangular | parabola
-    # --- validity -------------------------------------------------------------------------
-    "min_uniqueness": 0.01,  # (c2 - c1) / c2 below this: no depth
-    "min_texture": 0.0,  # window mean gradient magnitude (grey levels / px) below: no depth
+    # --- matching and validity (their meaning: tasks.core.multibaseline) ---------------
+    **MATCHING_DEFAULTS,
     # --- left-right check (densify.lrcheck) -----------------------------------------------
     "lr_max_diff_px": 1.0,  # disparity disagreement allowed, pixels of the pair's baseline
     "min_consistent": 1,  # neighbours (nearest per side) that must agree
@@ -140,318 +144,6 @@ DEFAULT_PARAMS: dict = {
     # --- misc -----------------------------------------------------------------------------
     "export_views": 3,  # colour pictures of depth / confidence of this many views in depth/
 }
-
-OCCLUSION_MODES = ("best_half", "sides", "all")
-SIDES = ("left", "right", "up", "down")
-
-
-# ------------------------------------------------------------------------------------------
-# The array: rotations, baselines, neighbours
-# ------------------------------------------------------------------------------------------
-
-
-def check_rectified(names: Sequence[str], poses: np.ndarray, max_rotation_deg: float) -> float:
-    """The largest rotation (degrees) between two of ``poses`` (N, 3, 4); InputError naming the
-    two views when it exceeds ``max_rotation_deg`` (the views are not one rectified array)."""
-    poses = np.asarray(poses, np.float64)
-    R = poses[:, :, :3]
-    worst, pair = 0.0, None
-    for i in range(len(R)):
-        for j in range(i + 1, len(R)):
-            a = rotation_angle_deg(R[j] @ R[i].T)
-            if a > worst:
-                worst, pair = a, (i, j)
-    if pair is not None and worst > float(max_rotation_deg):
-        i, j = pair
-        raise InputError(
-            f"densify=multibaseline needs a rectified camera array (one rotation for all "
-            f"views): {names[i]} and {names[j]} differ by {worst:.3g} deg of rotation, more than "
-            f"densify.max_rotation_deg={max_rotation_deg}; for views at different orientations "
-            "use densify=planesweep"
-        )
-    return worst
-
-
-def baseline_in_ref(pose_ref: np.ndarray, pose_src: np.ndarray) -> np.ndarray:
-    """(3,) the source camera's centre in the reference camera frame (model units)."""
-    pose_ref = np.asarray(pose_ref, np.float64)
-    return pose_ref[:, :3] @ camera_center(pose_src) + pose_ref[:, 3]
-
-
-def side_of(b: np.ndarray) -> str:
-    """``left`` / ``right`` / ``up`` / ``down``: where a neighbour at ``b`` (reference frame)
-    lies, by the larger of its lateral components (image x right, y down)."""
-    if abs(b[0]) >= abs(b[1]):
-        return "right" if b[0] > 0 else "left"
-    return "down" if b[1] > 0 else "up"
-
-
-def grid_step(centres: np.ndarray) -> float:
-    """The array's grid step: the median over views of the distance to the nearest other."""
-    C = np.asarray(centres, np.float64)
-    if len(C) < 2:
-        return float("nan")
-    d = np.linalg.norm(C[:, None] - C[None], axis=-1)
-    np.fill_diagonal(d, np.inf)
-    return float(np.median(d.min(axis=1)))
-
-
-def array_neighbours(
-    names: Sequence[str], poses: np.ndarray, used: np.ndarray, params
-) -> dict[str, list[tuple[str, str, float]]]:
-    """Each used view's neighbours ``[(name, side, steps), ...]``, nearest first.
-
-    ``poses`` (N, 3, 4) of ``names``; ``used`` (N,) bool.  A neighbour lies along the
-    reference's image rows or columns (within ``max_off_axis``) at most ``max_steps`` grid
-    steps away.  InputError when the used views are not rectified (:func:`check_rectified`).
-    """
-    idx = np.flatnonzero(np.asarray(used, bool))
-    poses = np.asarray(poses, np.float64)
-    check_rectified([names[i] for i in idx], poses[idx], float(params["max_rotation_deg"]))
-    step = grid_step(camera_center(poses[idx]))
-    off = float(params["max_off_axis"])
-    max_steps = float(params["max_steps"])
-    out: dict[str, list] = {}
-    for i in idx:
-        found = []
-        for j in idx:
-            if j == i:
-                continue
-            b = baseline_in_ref(poses[i], poses[j])
-            lat = math.hypot(b[0], b[1])
-            if lat <= 1e-9 * max(step, 1e-300):
-                continue
-            if min(abs(b[0]), abs(b[1])) > off * np.linalg.norm(b):
-                continue  # diagonal
-            steps = lat / step
-            if steps <= max_steps * (1 + 1e-6):
-                found.append((str(names[j]), side_of(b), float(steps)))
-        out[str(names[i])] = sorted(found, key=lambda x: (x[2], SIDES.index(x[1])))
-    return out
-
-
-def check_neighbours(
-    ref: str,
-    pose_ref: np.ndarray,
-    neighbours: Sequence[tuple[str, np.ndarray]],
-    step: float,
-    params,
-) -> None:
-    """InputError unless every ``(name, cam_from_world)`` of ``neighbours`` lies on the
-    reference's image rows or columns (``max_off_axis``) within ``max_steps`` grid steps of
-    ``step`` (model units): the neighbours :func:`array_neighbours` chooses."""
-    off, max_steps = float(params["max_off_axis"]), float(params["max_steps"])
-    for name, pose in neighbours:
-        b = baseline_in_ref(pose_ref, pose)
-        if min(abs(b[0]), abs(b[1])) > off * np.linalg.norm(b):
-            raise InputError(
-                f"multibaseline: {name} is not on a row or column of {ref} in the array "
-                f"(densify.max_off_axis={off})"
-            )
-        steps = math.hypot(b[0], b[1]) / step
-        if steps > max_steps * (1 + 1e-6):
-            raise InputError(
-                f"multibaseline: {name} is {steps:.3g} grid steps from {ref}, more than "
-                f"densify.max_steps={params['max_steps']}"
-            )
-
-
-def nearest_per_side(neighbours: Sequence[tuple[str, str, float]]) -> list[str]:
-    """The nearest neighbour on each side (the left-right check's partners)."""
-    best: dict[str, tuple[float, str]] = {}
-    for name, side, steps in neighbours:
-        if side not in best or steps < best[side][0]:
-            best[side] = (steps, name)
-    return [best[s][1] for s in SIDES if s in best]
-
-
-# ------------------------------------------------------------------------------------------
-# Matching
-# ------------------------------------------------------------------------------------------
-
-
-def _features(gray: np.ndarray) -> np.ndarray:
-    """(H, W, 3) float32: grey level and its Sobel x / y gradients (grey levels per pixel)."""
-    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE) / 8.0
-    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE) / 8.0
-    return np.ascontiguousarray(np.dstack([gray, gx, gy]).astype(np.float32))
-
-
-def auto_window(width: int, height: int) -> int:
-    """The default window side: ``2 round(max(W, H) / 100) + 1``, at least 5 (13 px at 640 x
-    480, 7 at 320 x 240: about the same part of the scene at any image size)."""
-    return max(5, 2 * int(round(max(width, height) / 100)) + 1)
-
-
-def window_of(params, width: int, height: int) -> int:
-    """``params["window"]`` checked (odd, >= 1), or :func:`auto_window` for 0."""
-    w = int(params["window"])
-    if w == 0:
-        return auto_window(width, height)
-    if w < 1 or w % 2 != 1:
-        raise InputError(f"densify.window={w}: expected an odd size >= 1, or 0 (auto)")
-    return w
-
-
-def _box(img: np.ndarray, w: int) -> np.ndarray:
-    return cv2.boxFilter(img, -1, (w, w), normalize=True, borderType=cv2.BORDER_REFLECT)
-
-
-class _Neighbour:
-    """One neighbour's image and the map reference pixel -> its pixel per inverse depth."""
-
-    def __init__(self, K_ref, pose_ref, K_src, pose_src, gray_src, name: str = ""):
-        self.name = name
-        self.b = baseline_in_ref(pose_ref, pose_src)
-        Rr, Rs = np.asarray(pose_ref, np.float64)[:, :3], np.asarray(pose_src, np.float64)[:, :3]
-        K_ref = np.asarray(K_ref, np.float64)
-        # virtual camera (reference rotation and K, source centre) -> real source pixels
-        self.H_rot = np.asarray(K_src, np.float64) @ Rs @ Rr.T @ np.linalg.inv(K_ref)
-        self.Kb = K_ref @ self.b
-        self.K_ref_inv = np.linalg.inv(K_ref)
-        self.feat = _features(gray_src)
-        self.side = side_of(self.b)
-        # pixels moved per unit of inverse depth (the lateral baseline in pixels x depth)
-        self.px_per_rho = float(math.hypot(K_ref[0, 0] * self.b[0], K_ref[1, 1] * self.b[1]))
-
-    def matrix(self, rho: float) -> np.ndarray:
-        """(3, 3) reference pixel -> source pixel for the plane z = 1 / rho (reference frame)."""
-        A = np.eye(3)
-        A[:, 2] -= rho * self.Kb  # (I - rho K b e3^T) in pixels: K (I - rho b e3^T) K^-1
-        return self.H_rot @ A
-
-    def warp(self, rho: float, size: tuple[int, int]) -> np.ndarray:
-        """(H, W, 3) source features sampled at the reference pixels; NaN outside."""
-        M = self.matrix(rho)
-        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-        if abs(M[2, 0]) < 1e-12 and abs(M[2, 1]) < 1e-12:
-            return cv2.warpAffine(
-                self.feat,
-                M[:2] / M[2, 2],
-                size,
-                flags=flags,
-                borderMode=cv2.BORDER_CONSTANT,
-                borderValue=(np.nan, np.nan, np.nan),
-            )
-        return cv2.warpPerspective(
-            self.feat,
-            M,
-            size,
-            flags=flags,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=(np.nan, np.nan, np.nan),
-        )
-
-
-def pixel_cost(ref: np.ndarray, warped: np.ndarray, gradient_weight: float, trunc: float):
-    """(H, W) float32 truncated absolute differences of grey level and gradients; the maximum
-    where the warped sample is outside the source image (NaN)."""
-    d = np.abs(warped - ref)
-    np.minimum(d, trunc, out=d)
-    cost = d[..., 0] + np.float32(gradient_weight) * (d[..., 1] + d[..., 2])
-    cost[np.isnan(cost)] = np.float32(trunc * (1.0 + 2.0 * gradient_weight))
-    return cost
-
-
-def inverse_depths(near: float, far: float, px_per_rho_max: float, params) -> np.ndarray:
-    """(D,) inverse depths from 1/far up to 1/near, ``disparity_step_px`` apart at the
-    largest baseline (at most ``max_hypotheses``, at least 5), and one step beyond each end."""
-    if not (np.isfinite(near) and np.isfinite(far)) or near <= 0 or far <= near:
-        raise InputError(f"multibaseline: empty or invalid depth range [{near}, {far}]")
-    step_px = float(params["disparity_step_px"])
-    if not step_px > 0:
-        raise InputError(f"densify.disparity_step_px={step_px}: expected > 0")
-    lo, hi = 1.0 / far, 1.0 / near
-    n = int(math.ceil((hi - lo) * px_per_rho_max / step_px)) + 1
-    n = max(min(n, int(params["max_hypotheses"]) - 2), 3)
-    rho = np.linspace(lo, hi, n)
-    step = rho[1] - rho[0]
-    # one more on either side: a minimum at an end of the range is no minimum (rejected), and
-    # the range's own ends stay measurable
-    return np.concatenate([[max(lo - step, 0.5 * lo)], rho, [hi + step]])
-
-
-def _aggregate(costs: dict[str, list[np.ndarray]], mode: str, w: int) -> np.ndarray:
-    """(H, W) window cost of one hypothesis from the neighbours' pixel costs by side."""
-    if mode == "best_half":
-        every = np.stack([_box(c, w) for cs in costs.values() for c in cs])
-        k = max(1, (len(every) + 1) // 2)
-        if k < len(every):
-            every = np.partition(every, k - 1, axis=0)[:k]
-        return every.mean(axis=0)
-    if mode == "all":
-        every = [c for cs in costs.values() for c in cs]
-        return _box(sum(every[1:], every[0].copy()) / np.float32(len(every)), w)
-    # sides: the box filter is linear, so the mean of a side's window costs is the window of
-    # its pixel costs' mean
-    side_cost = {
-        s: _box(sum(cs[1:], cs[0].copy()) / np.float32(len(cs)), w) for s, cs in costs.items()
-    }
-    axes = []
-    for pair in (("left", "right"), ("up", "down")):
-        present = [side_cost[s] for s in pair if s in side_cost]
-        if present:
-            axes.append(present[0] if len(present) == 1 else np.minimum(*present))
-    return axes[0] if len(axes) == 1 else 0.5 * (axes[0] + axes[1])
-
-
-def cost_volume(
-    ref_feat: np.ndarray,
-    neighbours: Sequence[_Neighbour],
-    rho: np.ndarray,
-    params,
-    progress: Progress = None,
-) -> np.ndarray:
-    """(D, H, W) float32 aggregated window costs over the inverse depths ``rho`` (D,)."""
-    h, w = ref_feat.shape[:2]
-    mode = str(params["occlusion"])
-    if mode not in OCCLUSION_MODES:
-        raise InputError(f"densify.occlusion={mode!r}: use one of {', '.join(OCCLUSION_MODES)}")
-    win = window_of(params, w, h)
-    gw, tr = float(params["gradient_weight"]), float(params["truncate"])
-    volume = np.empty((len(rho), h, w), np.float32)
-    for k, r in enumerate(rho):
-        costs: dict[str, list[np.ndarray]] = {}
-        for nb in neighbours:
-            costs.setdefault(nb.side, []).append(
-                pixel_cost(ref_feat, nb.warp(float(r), (w, h)), gw, tr)
-            )
-        volume[k] = _aggregate(costs, mode, win)
-        if progress is not None:
-            progress(f"hypothesis {k + 1}/{len(rho)}")
-    return volume
-
-
-def subpixel_offset(c_m: np.ndarray, c_0: np.ndarray, c_p: np.ndarray, kind: str) -> np.ndarray:
-    """Offset in [-0.5, 0.5] of the minimum through three costs at -1, 0, +1: the
-    equiangular (V) fit or a parabola."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        if kind == "equiangular":
-            denom = 2.0 * (np.maximum(c_m, c_p) - c_0)
-        elif kind == "parabola":
-            denom = 2.0 * (c_m - 2.0 * c_0 + c_p)
-        else:
-            raise InputError(f"densify.subpixel={kind!r}: use equiangular or parabola")
-        off = (c_m - c_p) / denom
-    return np.clip(np.where(denom > 1e-12, off, 0.0), -0.5, 0.5)
-
-
-def winner(volume: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(index (H, W) int, fractional index (H, W) float64, uniqueness (H, W) float32)``."""
-    D = volume.shape[0]
-    best = np.argmin(volume, axis=0)
-    take = lambda i: np.take_along_axis(volume, i[None], axis=0)[0]  # noqa: E731
-    i0 = np.clip(best, 1, D - 2)
-    off = subpixel_offset(take(i0 - 1), take(i0), take(i0 + 1), kind)
-    frac = best + np.where(best == i0, off, 0.0)
-    c1 = take(best)
-    c2 = np.full(c1.shape, np.inf, np.float32)
-    for k in range(D):
-        far = np.abs(best - k) >= 2
-        np.minimum(c2, np.where(far, volume[k], np.inf), out=c2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uniq = np.where(np.isfinite(c2) & (c2 > 0), (c2 - c1) / c2, 0.0)
-    return best, frac, np.clip(uniq, 0.0, 1.0).astype(np.float32)
 
 
 def plane_gradients(rho: np.ndarray, valid: np.ndarray, w: int) -> tuple[np.ndarray, ...]:
@@ -508,45 +200,15 @@ def multibaseline_depth(
     reference's and the neighbours' names, for messages.  Returns ``(depth_z (H, W) float32,
     NaN unknown; confidence (H, W) float32 in [0, 1]; normals_cam (H, W, 3) float32)``.
     InputError for no neighbours, views that are not rectified, a bad range or option.
+    The matching: :func:`tasks.core.multibaseline.array_inverse_depth`.
     """
     p = params
-    if not neighbours:
-        raise InputError("multibaseline: no neighbour views")
     if int(p["normal_window"]) % 2 != 1 or int(p["normal_window"]) < 3:
         raise InputError(f"densify.normal_window={p['normal_window']}: expected an odd size >= 3")
-    t0 = time.perf_counter()
-    gray = to_gray(ref_rgb)
-    h, w = gray.shape
-    pose_ref = np.asarray(pose_ref, np.float64)
-    names = list(names) if names else ["reference"] + [f"neighbour {k}" for k in range(99)]
-    all_poses = np.stack([pose_ref] + [np.asarray(nb[2], np.float64) for nb in neighbours])
-    check_rectified(names[: len(all_poses)], all_poses, float(p["max_rotation_deg"]))
-    nbs = []
-    for k, (rgb, K_s, pose_s) in enumerate(neighbours):
-        g = to_gray(rgb)
-        if g.shape != gray.shape:
-            raise InputError(
-                f"multibaseline: {names[k + 1]} is {g.shape[1]}x{g.shape[0]} but the reference "
-                f"{names[0]} is {w}x{h}"
-            )
-        nbs.append(_Neighbour(K_ref, pose_ref, K_s, pose_s, g, names[k + 1]))
-    rho = inverse_depths(float(near), float(far), max(nb.px_per_rho for nb in nbs), p)
-    ref_feat = _features(gray)
-    volume = cost_volume(ref_feat, nbs, rho, p, progress)
-    best, frac, uniq = winner(volume, str(p["subpixel"]))
-    del volume
-    rho_best = np.interp(frac, np.arange(len(rho)), rho)
-    depth = (1.0 / rho_best).astype(np.float32)
-    texture = _box(np.hypot(ref_feat[..., 1], ref_feat[..., 2]), window_of(p, w, h))
-    bad = uniq < float(p["min_uniqueness"])
-    bad |= texture < float(p["min_texture"])
-    bad |= (best == 0) | (best == len(rho) - 1)
-    bad |= ~np.isfinite(depth)
-    if roi is not None:
-        bad |= ~_inside_roi(np.where(bad, np.nan, depth), K_ref, pose_ref, roi)
-    depth[bad] = np.nan
-    conf = np.where(bad, 0.0, uniq).astype(np.float32)
-    a, gu, gv = plane_gradients(rho_best, ~bad, int(p["normal_window"]))
+    depth, conf, rho_best, valid = array_inverse_depth(
+        ref_rgb, K_ref, pose_ref, neighbours, near, far, p, roi, progress, names
+    )
+    a, gu, gv = plane_gradients(rho_best, valid, int(p["normal_window"]))
     fit = np.isfinite(a)
     normals = normals_from_inverse_depth(
         np.asarray(K_ref, np.float64),
@@ -554,24 +216,7 @@ def multibaseline_depth(
         np.where(fit, gu, 0.0),
         np.where(fit, gv, 0.0),
     )
-    log.debug(
-        "multibaseline %dx%d, %d neighbours, %d hypotheses: %.2f s, %.0f%% valid",
-        w,
-        h,
-        len(nbs),
-        len(rho),
-        time.perf_counter() - t0,
-        100 * np.isfinite(depth).mean(),
-    )
     return depth, conf, normals
-
-
-def _inside_roi(depth, K, pose, roi) -> np.ndarray:
-    pts = backproject_map(depth, np.asarray(K, np.float64), pose).reshape(-1, 3)
-    ok = np.isfinite(pts).all(axis=1)
-    inside = np.zeros(len(pts), bool)
-    inside[ok] = points_in_box(pts[ok], *roi)
-    return inside.reshape(depth.shape)
 
 
 # ------------------------------------------------------------------------------------------
@@ -736,6 +381,7 @@ VERSION = {"depth": "1", "lrcheck": "1", "metrics": "1"}
 
 DEPTH_KEYS = (
     "max_steps",
+    "neighbours_per_side",
     "max_off_axis",
     "max_rotation_deg",
     "window",
