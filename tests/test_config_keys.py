@@ -87,6 +87,8 @@ BASES = {
     "indoor_tsdf": ["dataset=indoor", "~sfm", "fuse=tsdf"],
     # the camera array: the graph tests/test_array.py runs end to end
     "array": ARRAY_E2E,
+    # the same with the adaptive choice of its views
+    "array_select": [("views=array" if o == "views=default" else o) for o in ARRAY_E2E],
     "middlebury": [
         "dataset=stereo",
         f"dataset.path={DATA / 'middlebury_stereo'}",
@@ -127,6 +129,7 @@ OPTION_BASE = {
     ("synthesize", "mpi"): "indoor_mpi",
     ("dataset", "array"): "array",
     ("densify", "multibaseline"): "array",
+    ("views", "array"): "array_select",
 }
 NEEDS_DATA = {
     "temple": "temple_ring",
@@ -137,6 +140,8 @@ NEEDS_DATA = {
 # Values whose change is not a plain +1 / x1.25 / not: another valid value of the option; a
 # dict sets several values of the section together (values that are only valid as a set).
 ALTERNATIVES = {
+    "views.choice": "fixed",  # the base chooses adaptively
+    "views.n": 7,  # a fixed pattern's count too
     "views.roi": "none",  # the base (indoor) has the dataset's box: none drops it
     "evaluate.without_holdout": "skip",  # the base holds views out: skip changes nothing
     "dataset.extensions": [".png"],

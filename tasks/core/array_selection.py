@@ -19,9 +19,107 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import cv2
 import numpy as np
 
+from tasks.core.artifacts import InputError
+from tasks.core.geometry import camera_center
+from tasks.core.multibaseline import grid_step
 from tasks.core.warp import Source, dibr
+
+
+def grid_positions(names: Sequence[str], poses: np.ndarray) -> dict[str, tuple[int, int]]:
+    """Each view's (row, column) on the array's grid, from its pose.
+
+    ``poses`` (N, 3, 4) ``cam_from_world`` of one rectified array (one rotation): the camera
+    centres in the first view's camera frame, x to the right (columns) and y down (rows), in
+    grid steps (:func:`tasks.core.multibaseline.grid_step`) from the top-left one, rounded.
+    InputError when two views fall on one grid position.
+    """
+    poses = np.asarray(poses, np.float64)
+    centres = camera_center(poses)
+    step = grid_step(centres)
+    if not np.isfinite(step) or step <= 0:
+        raise InputError(f"views: {len(names)} view(s) at one place make no camera array")
+    local = (poses[0][:, :3] @ (centres - centres[0]).T).T
+    rows = np.round((local[:, 1] - local[:, 1].min()) / step).astype(int)
+    cols = np.round((local[:, 0] - local[:, 0].min()) / step).astype(int)
+    out: dict[str, tuple[int, int]] = {}
+    seen: dict[tuple[int, int], str] = {}
+    for n, r, c in zip(names, rows, cols):
+        rc = (int(r), int(c))
+        if rc in seen:
+            raise InputError(
+                f"views: {seen[rc]} and {n} are on one grid position {rc} of the array (grid "
+                f"step {step:.4g}): views=array needs one view per position"
+            )
+        seen[rc] = str(n)
+        out[str(n)] = rc
+    return out
+
+
+FIXED_COUNTS = (4, 7, 11)
+
+
+def fixed_pattern(grid_rc: dict[str, tuple[int, int]], n: int) -> list[str]:
+    """The fixed patterns of METHODS.md, for a grid of any size (the 5 x 5 array's positions
+    in brackets): 4, the corners; 7, the corners, the centre and the middle of the first and
+    last columns ([2, 0], [2, 4]); 11, the 3 x 3 pattern of the first, middle and last rows and
+    columns, and the middle row's quarter columns ([2, 1], [2, 3]); the grid's count, every
+    view.  InputError for any other n, or a pattern position without a view."""
+    rows = sorted({rc[0] for rc in grid_rc.values()})
+    cols = sorted({rc[1] for rc in grid_rc.values()})
+    if n == len(grid_rc):
+        return sorted(grid_rc)
+    r0, rm, r1 = rows[0], rows[len(rows) // 2], rows[-1]
+    c0, cm, c1 = cols[0], cols[len(cols) // 2], cols[-1]
+    corners = [(r0, c0), (r0, c1), (r1, c0), (r1, c1)]
+    if n == 4:
+        want = corners
+    elif n == 7:
+        want = [*corners, (rm, cm), (rm, c0), (rm, c1)]
+    elif n == 11:
+        quarter = [cols[len(cols) // 4], cols[(3 * len(cols)) // 4]]
+        want = [(r, c) for r in (r0, rm, r1) for c in (c0, cm, c1)] + [(rm, c) for c in quarter]
+    else:
+        raise InputError(
+            f"views.n={n} with views.choice=fixed: the fixed patterns have "
+            f"{', '.join(map(str, FIXED_COUNTS))} or all {len(grid_rc)} views"
+        )
+    at = {rc: name for name, rc in grid_rc.items()}
+    missing = [rc for rc in dict.fromkeys(want) if rc not in at]
+    if missing or len(set(want)) != n:
+        raise InputError(
+            f"views.n={n} with views.choice=fixed: the {len(rows)} x {len(cols)} grid has no "
+            f"view at {missing or 'distinct positions'} of the pattern"
+        )
+    return [at[rc] for rc in want]
+
+
+def coarse_view(rgb: np.ndarray, K: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(rgb resized to width pixels wide (area average), K of the resized grid)``; the
+    image itself when it is no wider.  Pixel centres stay OpenCV's (u + 0.5 scales)."""
+    h, w = rgb.shape[:2]
+    if width >= w:
+        return rgb, np.asarray(K, np.float64)
+    s = width / w
+    hh = max(1, int(round(h * s)))
+    sx, sy = width / w, hh / h
+    out = cv2.resize(rgb, (int(width), hh), interpolation=cv2.INTER_AREA)
+    K2 = np.asarray(K, np.float64).copy()
+    K2[0] *= sx
+    K2[1] *= sy
+    K2[0, 2] = sx * (K[0, 2] + 0.5) - 0.5
+    K2[1, 2] = sy * (K[1, 2] + 0.5) - 0.5
+    return out, K2
+
+
+def nearest(chosen: Sequence[Source], view: Source, k: int) -> list[Source]:
+    """The ``k`` of ``chosen`` whose camera centres are nearest ``view``'s (ties by name)."""
+    c = camera_center(np.asarray(view.cam_from_world, np.float64))
+    d = [(float(np.linalg.norm(camera_center(np.asarray(s.cam_from_world)) - c)), s.name, s)
+         for s in chosen]  # fmt: skip
+    return [s for _, _, s in sorted(d, key=lambda x: x[:2])[: max(1, int(k))]]
 
 
 def corner_views(grid_rc: dict[str, tuple[int, int]]) -> list[str]:
@@ -32,12 +130,16 @@ def corner_views(grid_rc: dict[str, tuple[int, int]]) -> list[str]:
     return sorted(n for n, rc in grid_rc.items() if tuple(rc) in corners)
 
 
-def prediction_error(chosen: Sequence[Source], view: Source, depth_tol: float = 0.02) -> float:
+def prediction_error(
+    chosen: Sequence[Source], view: Source, depth_tol: float = 0.02, n_sources: int = 0
+) -> float:
     """RMS RGB difference (grey levels, 0..255) between ``view`` and its synthesis from
-    ``chosen`` (holes filled), over the pixels of ``view`` whose depth is known."""
+    ``chosen`` (holes filled; from the ``n_sources`` nearest of them, 0: all), over the pixels
+    of ``view`` whose depth is known."""
     rgb = np.asarray(view.rgb)
     h, w = rgb.shape[:2]
-    out = dibr(list(chosen), view.K_image, view.cam_from_world, w, h, depth_tol=depth_tol)
+    srcs = nearest(chosen, view, n_sources) if n_sources > 0 else list(chosen)
+    out = dibr(srcs, view.K_image, view.cam_from_world, w, h, depth_tol=depth_tol)
     known = np.isfinite(np.asarray(view.depth_z_m)) if view.depth_z_m.shape == (h, w) else None
     sq = ((out.rgb.astype(np.float32) - rgb.astype(np.float32)) ** 2).mean(axis=2)
     return float(np.sqrt(sq[known].mean() if known is not None and known.any() else sq.mean()))
@@ -49,12 +151,17 @@ def choose_views(
     n_max: int,
     tol: float,
     depth_tol: float = 0.02,
+    n_sources: int = 0,
+    progress=None,
 ) -> tuple[list[str], list[dict]]:
     """Greedy adaptive choice (module doc).
 
     ``views``: every grid view's (coarse) colour, depth, K and pose; ``grid_rc``: its (row,
-    column) on the grid.  Returns ``(chosen names, history)``; ``history[k]``: the chosen
-    views after step k, the worst-predicted left-out view and its error, and the mean error.
+    column) on the grid; ``n_sources``: each left-out view is synthesised from its nearest
+    this many chosen views (0: all of them; the synthesis stage takes 4); ``progress``: a
+    callable given a line per step.  Returns ``(chosen names, history)``; ``history[k]``: the chosen
+    views after step k, the worst-predicted left-out view and its error, the mean error, and
+    every left-out view's error (``errors``).
     """
     names = list(views)
     if n_max < 1:
@@ -67,11 +174,14 @@ def choose_views(
             history.append({"chosen": list(chosen), "worst": None, "worst_error": 0.0,
                             "mean_error": 0.0})  # fmt: skip
             break
-        errors = {n: prediction_error([views[c] for c in chosen], views[n], depth_tol)
-                  for n in rest}  # fmt: skip
+        errors = {n: prediction_error([views[c] for c in chosen], views[n], depth_tol,
+                                      n_sources) for n in rest}  # fmt: skip
         worst = max(rest, key=lambda n: (errors[n], n))
         history.append({"chosen": list(chosen), "worst": worst, "worst_error": errors[worst],
-                        "mean_error": float(np.mean(list(errors.values())))})  # fmt: skip
+                        "mean_error": float(np.mean(list(errors.values()))),
+                        "errors": {n: round(float(e), 3) for n, e in errors.items()}})  # fmt: skip
+        if progress is not None:
+            progress(f"{len(chosen)} views chosen, worst {worst} {errors[worst]:.2f} RMS")
         if errors[worst] <= tol or len(chosen) >= n_max:
             break
         chosen.append(worst)

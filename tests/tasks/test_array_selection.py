@@ -2,7 +2,18 @@
 
 from __future__ import annotations
 
-from tasks.core.array_selection import choose_views, corner_views, prediction_error
+import numpy as np
+import pytest
+
+from tasks.core.array_selection import (
+    choose_views,
+    coarse_view,
+    corner_views,
+    fixed_pattern,
+    grid_positions,
+    prediction_error,
+)
+from tasks.core.artifacts import InputError
 from tests.tasks import test_warp as tw
 
 STEP_M = 0.04
@@ -64,3 +75,45 @@ def test_a_view_predicts_itself_and_a_far_corner_predicts_it_worse():
     v = views["grid_r2_c2"]
     assert prediction_error([v], v) < 0.5
     assert prediction_error([views["grid_r0_c0"]], v) > 5 * prediction_error([v], v)
+
+
+def test_grid_positions_from_poses_whatever_the_order_and_the_origin():
+    names = [f"v{k}" for k in range(6)]
+    rc_true = [(1, 2), (0, 0), (1, 0), (0, 2), (0, 1), (1, 1)]
+    poses = np.stack([tw.pose_at(((c - 7) * STEP_M, (r + 3) * STEP_M, 0.0)) for r, c in rc_true])
+    assert grid_positions(names, poses) == dict(zip(names, rc_true))
+
+
+def test_two_views_on_one_grid_position_are_refused():
+    xs = (0.0, STEP_M, 2 * STEP_M, 2.1 * STEP_M)  # the last two 0.1 step apart
+    poses = np.stack([tw.pose_at((x, 0.0, 0.0)) for x in xs])
+    with pytest.raises(InputError, match="c and d are on one grid position"):
+        grid_positions(["a", "b", "c", "d"], poses)
+
+
+def test_fixed_patterns_of_the_5x5_grid():
+    rc = {f"grid_r{r}_c{c}": (r, c) for r in range(5) for c in range(5)}
+    g = lambda *p: {f"grid_r{r}_c{c}" for r, c in p}  # noqa: E731
+    corners = g((0, 0), (0, 4), (4, 0), (4, 4))
+    assert set(fixed_pattern(rc, 4)) == corners
+    assert set(fixed_pattern(rc, 7)) == corners | g((2, 2), (2, 0), (2, 4))
+    eleven = g(*[(r, c) for r in (0, 2, 4) for c in (0, 2, 4)], (2, 1), (2, 3))
+    assert set(fixed_pattern(rc, 11)) == eleven and len(fixed_pattern(rc, 11)) == 11
+    assert fixed_pattern(rc, 25) == sorted(rc)
+    with pytest.raises(InputError, match="4, 7, 11 or all 25"):
+        fixed_pattern(rc, 9)
+
+
+def test_coarse_view_keeps_pixel_centres():
+    """A point's pixel in the coarse grid is its full-resolution pixel scaled about the
+    pixel corners (OpenCV centres: u + 0.5 scales)."""
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    rgb = np.zeros((480, 640, 3), np.uint8)
+    small, K2 = coarse_view(rgb, K, 160)
+    assert small.shape == (120, 160, 3)
+    X = np.array([0.1, -0.05, 1.0])
+    u_full = (K @ X)[:2] / X[2]
+    u_small = (K2 @ X)[:2] / X[2]
+    assert np.allclose(u_small + 0.5, (u_full + 0.5) / 4.0)
+    same, K3 = coarse_view(rgb, K, 640)
+    assert same is rgb and np.allclose(K3, K)

@@ -1,0 +1,12 @@
+# View selection for a camera array (dataset=array or any rectified grid of views): choose the
+# grid views the dense stages use.  choice=adaptive: a coarse pass of every grid view's depth
+# (views.coarse_width px wide), then from the corners add the view the chosen ones predict
+# worst (DIBR, RMS grey levels) until views.n views or every other view within views.tol;
+# choice=fixed: the published patterns of views.n = 4 (corners), 7, 11 or all views.
+# Pictures views/choice.png, views/choice.json; views.selected in metrics.json.
+#   python -m pipeline +experiment=array views.n=7
+#   python -m pipeline -m +experiment=array views.choice=fixed,adaptive views.n=4,7,11,25
+# Every value and its meaning: ARRAY_PARAMS in tasks/sparse/array_views.py and the selection
+# values of views=default (DEFAULT_PARAMS in tasks/core/view_selection.py).
+defaults: [array_schema, _self_]
+impl: tasks.sparse.array_views:plan_array_views

@@ -1,0 +1,365 @@
+"""View selection for a camera array (``views=array``): the few grid views that do the work.
+
+METHODS.md "Adaptive view selection for array cameras": a 5 x 5 array gives 25 views, and the
+question is how few of them reproduce the result of all 25.  This option chooses the views
+(``choice``) and hands the dense stages a :class:`~tasks.core.artifacts.ViewSelection` whose
+subset is the chosen views, so that densify, fuse, mesh, texture and synthesize use those
+alone (the held-out views of ``views.holdout`` stay out, as with ``views=default``):
+
+* ``adaptive``: a coarse pass computes every grid view's depth at ``coarse_width`` pixels wide
+  (task ``views.coarse_depth[<view>]``: the multi-baseline matching of
+  :mod:`tasks.core.multibaseline` along its rows and columns, ``coarse_max_steps`` grid steps
+  each way), then ``views.choose`` runs :func:`tasks.core.array_selection.choose_views`: from
+  the grid's corners, add the view that the chosen ones predict worst (DIBR from its
+  ``n_sources`` nearest chosen views, RMS over its pixels of known depth, grey levels) until
+  ``n`` views are chosen or every left-out view is predicted within ``tol``.  The distance
+  between the result from n views and from all of them is thus the synthesis error of the
+  left-out views, which all-views results reproduce exactly;
+* ``fixed``: the published patterns (:func:`tasks.core.array_selection.fixed_pattern`): 4
+  corners; 7 (corners, centre, middle of the outer columns); 11; every view.
+
+The candidates are the registered, not held-out views of ``views.subset`` (all by default);
+their (row, column) on the grid comes from their poses
+(:func:`tasks.core.array_selection.grid_positions`), so SfM poses work as well as a rig's.
+The views must be one rectified array (rotations within ``max_rotation_deg``), else an
+InputError names the two views.
+
+Writes ``views.choose`` (:class:`ArrayChoice`: the chosen views in order, each step's worst
+left-out view and errors; exported as ``views/choice.json`` and ``views/choice.png``, the
+grid with the chosen views framed), ``views.select`` over the chosen views (the source
+ranking, depth ranges and region of interest of ``views=default``) and metrics
+``views.selected`` (count), ``views.candidates``, and for ``adaptive``
+``views.adaptive.worst_error`` / ``views.adaptive.mean_error`` (grey levels RMS at the end)
+and ``views.adaptive.seconds`` (the choice itself, without the coarse pass).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.artifacts import Artifact, Metrics, export_metrics
+from pipeline.taskdef import schema, task
+from tasks.core.array_selection import (
+    choose_views,
+    coarse_view,
+    fixed_pattern,
+    grid_positions,
+)
+from tasks.core.artifacts import (
+    DatasetMeta,
+    DepthMap,
+    ImageArtifact,
+    InputError,
+    SparseModel,
+    ViewSelection,
+)
+from tasks.core.image import undistort_rgb, write_picture
+from tasks.core.multibaseline import (
+    MATCHING_DEFAULTS,
+    array_inverse_depth,
+    array_neighbours,
+    check_rectified,
+)
+from tasks.core.outputs import ViewsOutput
+from tasks.core.view_selection import DEFAULT_PARAMS as SELECTION_PARAMS
+from tasks.core.view_selection import select_views
+from tasks.core.warp import Source
+from tasks.sparse.views import _select_task
+
+log = logging.getLogger(__name__)
+
+ARRAY_PARAMS: dict = {
+    "choice": "adaptive",  # adaptive | fixed (module docstring)
+    # adaptive: at most this many views; fixed: the pattern of this many (4, 7, 11 or all)
+    "n": 9,
+    "tol": 3.0,  # adaptive: stop once every left-out view is predicted within this (RMS, 0..255)
+    "n_sources": 4,  # adaptive: a left-out view is synthesised from its nearest this many
+    "depth_tol": 0.02,  # adaptive: relative depth agreement of DIBR's visibility tests
+    "coarse_width": 160,  # adaptive: width of the coarse pass, pixels (the views' own if less)
+    "coarse_max_steps": 2,  # adaptive: coarse-pass neighbours up to this many grid steps away
+    "max_rotation_deg": 0.5,  # views rotated more than this relative to each other: InputError
+}
+CHOICES = ("adaptive", "fixed")
+
+VERSION = {"coarse": "1", "choose": "1", "select": "1", "metrics": "1"}
+
+ArrayViewsConfig = schema(
+    "ArrayViewsConfig",
+    "tasks.sparse.array_views:plan_array_views",
+    {**SELECTION_PARAMS, **ARRAY_PARAMS},
+)
+CONFIGS = {("views", "array"): ArrayViewsConfig}
+
+
+@dataclass
+class ArrayChoice(Artifact, stored_as="array_choice"):
+    """``views.choose``: the grid views chosen, in the order chosen.
+
+    ``grid``: ``[[name, row, column], ...]`` of every candidate; ``history``: per step of the
+    adaptive choice ``{"chosen": [...], "worst": name or None, "worst_error", "mean_error"}``
+    (grey levels RMS; empty for a fixed pattern); ``thumbnails``: (K, h, w, 3) uint8 coarse
+    pictures of the candidates in ``grid`` order (for the exported picture).
+    """
+
+    choice: str
+    chosen: list = field(default_factory=list)
+    grid: list = field(default_factory=list)
+    history: list = field(default_factory=list)
+    seconds: float = 0.0
+    thumbnails: np.ndarray = field(default_factory=lambda: np.zeros((0, 1, 1, 3), np.uint8))
+
+
+def _view(model: SparseModel, image: ImageArtifact):
+    """(rgb undistorted, K, cam_from_world) of a registered view."""
+    names = list(model.names)
+    if image.name not in names or not model.registered[names.index(image.name)]:
+        raise InputError(f"views=array: view {image.name} is not registered by sfm")
+    i = names.index(image.name)
+    K = np.asarray(model.K[i], np.float64)
+    dist = np.asarray(model.dist)[i] if len(model.dist) else None
+    return undistort_rgb(np.asarray(image.rgb), K, dist), K, np.asarray(model.cam_from_world[i])
+
+
+COARSE_KEYS = ("coarse_width", "coarse_max_steps", "max_rotation_deg")
+
+
+@task("views.coarse_depth", version=VERSION["coarse"], reads=COARSE_KEYS)
+def _coarse_task(params, ref: ImageArtifact, neighbours: list, model: SparseModel) -> DepthMap:
+    """One grid view's depth on the coarse pass; planner data: ``depth_min`` / ``depth_max``
+    (the view's z range), ``matching`` (the matching values)."""
+    width = int(params["coarse_width"])
+    if width < 16:
+        raise InputError(f"views.coarse_width={width}: expected at least 16 pixels")
+    rgb, K, pose = _view(model, ref)
+    rgb_c, K_c = coarse_view(rgb, K, width)
+    nbs = []
+    for im in neighbours:
+        n_rgb, n_K, n_pose = _view(model, im)
+        n_rgb_c, n_K_c = coarse_view(n_rgb, n_K, width)
+        nbs.append((n_rgb_c, n_K_c, n_pose))
+    p = {**params["matching"], "max_rotation_deg": params["max_rotation_deg"]}
+    depth, conf, _, _ = array_inverse_depth(
+        rgb_c,
+        K_c,
+        pose,
+        nbs,
+        params["depth_min"],
+        params["depth_max"],
+        p,
+        names=[ref.name] + [im.name for im in neighbours],
+    )
+    return DepthMap(
+        name=ref.name,
+        depth_z_m=depth,
+        confidence=conf,
+        normals_cam=np.zeros((*depth.shape, 3), np.float32),
+        K=K_c,
+        cam_from_world=pose,
+        sources=[im.name for im in neighbours],
+        units="m" if model.metric else "model",
+        method="multibaseline-coarse",
+    )
+
+
+CHOOSE_KEYS = ("choice", "n", "tol", "n_sources", "depth_tol")
+
+
+@task("views.choose", version=VERSION["choose"], reads=CHOOSE_KEYS)
+def _choose_task(params, images: list, depths: list, model: SparseModel) -> ArrayChoice:
+    """The adaptive choice over the candidates (planner data: ``grid``)."""
+    t0 = time.perf_counter()
+    views = {}
+    for im, dm in zip(images, depths):
+        rgb, K, _ = _view(model, im)
+        w = np.asarray(dm.depth_z_m).shape[1]
+        rgb_c, K_c = coarse_view(rgb, K, w)
+        depth = np.asarray(dm.depth_z_m)
+        views[im.name] = Source(im.name, rgb_c, K_c, depth, K_c, dm.cam_from_world)
+    grid_rc = {name: (int(r), int(c)) for name, r, c in params["grid"]}
+    chosen, history = choose_views(
+        views,
+        grid_rc,
+        n_max=int(params["n"]),
+        tol=float(params["tol"]),
+        depth_tol=float(params["depth_tol"]),
+        n_sources=int(params["n_sources"]),
+        progress=lambda line: log.info("views.choose: %s", line),
+    )
+    thumbs = np.stack([views[name].rgb for name, _, _ in params["grid"]]).astype(np.uint8)
+    return ArrayChoice(
+        choice="adaptive",
+        chosen=chosen,
+        grid=params["grid"],
+        history=history,
+        seconds=time.perf_counter() - t0,
+        thumbnails=thumbs,
+    )
+
+
+@task("views.pattern", version=VERSION["choose"], reads=("choice", "n"))
+def _pattern_task(params) -> ArrayChoice:
+    """A fixed pattern of the grid (planner data: ``grid``)."""
+    grid_rc = {name: (int(r), int(c)) for name, r, c in params["grid"]}
+    return ArrayChoice(choice="fixed", chosen=fixed_pattern(grid_rc, int(params["n"])),
+                       grid=params["grid"])  # fmt: skip
+
+
+@task("views.array_select", version=VERSION["select"], reads=tuple(SELECTION_PARAMS))
+def _array_select_task(params, model: SparseModel, meta: DatasetMeta, choice: ArrayChoice):
+    """``views.select`` over the chosen views: every selection value, the subset replaced."""
+    return select_views(model, {**params, "subset": list(choice.chosen)}, meta)
+
+
+@task("views.array_metrics", version=VERSION["metrics"])
+def _metrics_task(params, choice: ArrayChoice, selection: ViewSelection) -> Metrics:
+    values = {
+        "views.selected": int(np.asarray(selection.used, bool).sum()),
+        "views.candidates": len(choice.grid),
+    }
+    if choice.history:
+        values["views.adaptive.worst_error"] = float(choice.history[-1]["worst_error"])
+        values["views.adaptive.mean_error"] = float(choice.history[-1]["mean_error"])
+        values["views.adaptive.seconds"] = float(choice.seconds)
+    return Metrics(values=values)
+
+
+def choice_picture(choice: ArrayChoice) -> np.ndarray:
+    """The grid of coarse thumbnails, the chosen views framed in green with their order, the
+    others with their final prediction error (grey, RMS)."""
+    rc = {name: (int(r), int(c)) for name, r, c in choice.grid}
+    if not len(choice.thumbnails):
+        return np.zeros((1, 1, 3), np.uint8)
+    th, tw = choice.thumbnails.shape[1:3]
+    scale = max(1, 120 // max(tw, 1)) if tw < 120 else 1
+    th, tw = th * scale, tw * scale
+    rows = 1 + max(r for r, _ in rc.values())
+    cols = 1 + max(c for _, c in rc.values())
+    pad = 6
+    out = np.full((rows * (th + pad) + pad, cols * (tw + pad) + pad, 3), 255, np.uint8)
+    order = {n: k + 1 for k, n in enumerate(choice.chosen)}
+    errors = {}
+    if choice.history:
+        last = choice.history[-1]
+        errors = last.get("errors", {})
+    for k, (name, r, c) in enumerate(choice.grid):
+        img = choice.thumbnails[k]
+        if scale > 1:
+            img = cv2.resize(img, (tw, th), interpolation=cv2.INTER_NEAREST)
+        if name not in order:
+            img = (0.45 * img + 0.55 * 255).astype(np.uint8)
+        y, x = pad + int(r) * (th + pad), pad + int(c) * (tw + pad)
+        out[y : y + th, x : x + tw] = img
+        if name in order:
+            cv2.rectangle(out, (x - 3, y - 3), (x + tw + 2, y + th + 2), (0, 170, 0), 3)
+            label = str(order[name])
+        else:
+            label = f"{errors[name]:.1f}" if name in errors else ""
+        if label:
+            cv2.putText(out, label, (x + 4, y + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 2)
+            cv2.putText(out, label, (x + 4, y + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255,) * 3, 1)
+    return out
+
+
+def export_choice(choice: ArrayChoice, run_dir: Path) -> dict:
+    doc = {
+        "choice": choice.choice,
+        "chosen": list(choice.chosen),
+        "grid": {name: [int(r), int(c)] for name, r, c in choice.grid},
+        "history": choice.history,
+        "seconds": choice.seconds,
+    }
+    out = Path(run_dir) / "views" / "choice.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc, indent=1))
+    return {
+        "views_choice": "views/choice.json",
+        "views_choice_picture": write_picture(choice_picture(choice), run_dir, "views/choice.png"),
+    }
+
+
+def plan_array_views(cfg: dict, g) -> ViewsOutput:
+    """The coarse pass and the choice (adaptive) or the pattern (fixed), then the selection."""
+    choice = str(cfg["choice"])
+    if choice not in CHOICES:
+        raise InputError(f"views.choice={choice!r}: use one of {', '.join(CHOICES)}")
+    model_node = g.stage("sfm").model
+    meta_node = g.stage("ingest").meta
+    images = g.stage("ingest").images
+    # every candidate's depth range and the held-out views: the selection over the candidates
+    first = g.task(_select_task, inputs={"model": model_node, "meta": meta_node},
+                   describes="SfM model")  # fmt: skip
+    sel: ViewSelection = g.value(first)
+    model: SparseModel = g.value(model_node)
+    cand = np.asarray(sel.used, bool) & np.asarray(model.registered, bool)
+    names = [str(n) for n in np.asarray(model.names)[cand]]
+    if len(names) < 2:
+        raise InputError(f"views=array: {len(names)} candidate view(s); at least 2 are needed")
+    poses = np.asarray(model.cam_from_world, np.float64)
+    check_rectified(names, poses[cand], float(cfg["max_rotation_deg"]))
+    grid_rc = grid_positions(names, poses[cand])
+    grid = [[n, *grid_rc[n]] for n in sorted(names, key=lambda n: (grid_rc[n], n))]
+    if choice == "fixed":
+        choice_node = g.task(_pattern_task, params={"grid": grid}, exports=export_choice,
+                             describes=f"{len(grid)} grid views")  # fmt: skip
+    else:
+        found = array_neighbours(
+            list(model.names),
+            poses,
+            cand,
+            {
+                "max_rotation_deg": cfg["max_rotation_deg"],
+                "max_off_axis": 0.1,
+                "max_steps": cfg["coarse_max_steps"],
+            },
+        )
+        index = {n: i for i, n in enumerate(sel.names)}
+        per_view = {}
+        for name, _, _ in grid:
+            nbs = [n for n, _, _ in found.get(name, [])]
+            near, far = float(sel.depth_min_m[index[name]]), float(sel.depth_max_m[index[name]])
+            if not nbs or not (np.isfinite(near) and np.isfinite(far)):
+                raise InputError(
+                    f"views=array: view {name} has no neighbour along the array's rows or "
+                    f"columns within views.coarse_max_steps={cfg['coarse_max_steps']}, or no "
+                    "depth range (too few SfM points)"
+                )
+            per_view[name] = {
+                "params": {"depth_min": near, "depth_max": far, "matching": MATCHING_DEFAULTS},
+                "inputs": {
+                    "ref": images[name],
+                    "neighbours": [images[n] for n in nbs],
+                    "model": model_node,
+                },  # fmt: skip
+                "describes": f"view {name} at {cfg['coarse_width']} px wide",
+            }
+        coarse = g.map(_coarse_task, per_view)
+        choice_node = g.task(
+            _choose_task,
+            params={"grid": grid},
+            inputs={
+                "images": [images[n] for n, _, _ in grid],
+                "depths": [coarse[n] for n, _, _ in grid],
+                "model": model_node,
+            },
+            exports=export_choice,
+            describes=f"{len(grid)} coarse depth maps",
+        )
+    selection = g.task(
+        _array_select_task,
+        inputs={"model": model_node, "meta": meta_node, "choice": choice_node},
+        describes="the chosen views",
+    )
+    g.task(
+        _metrics_task,
+        inputs={"choice": choice_node, "selection": selection},
+        exports=export_metrics,
+        describes="the choice",
+    )
+    return ViewsOutput(selection=selection)
