@@ -1063,7 +1063,7 @@ class Job:
     run_dir: Path
     status: str  # finished | failed | running
     values: dict  # swept parameter -> value of this job
-    metrics: dict  # numeric metrics, plus run.seconds / run.computed_tasks
+    metrics: dict  # numeric metrics, plus run.seconds / run.computed_tasks / computed_seconds
     manifest: dict | None = None
 
 
@@ -1150,6 +1150,11 @@ def read_sweep(sweep_dir: Path, current: tuple[Path, dict] | None = None) -> Swe
             if "seconds" in man:
                 metrics["run.seconds"] = float(man["seconds"])
             metrics["run.computed_tasks"] = float(sum(t.get("status") == "computed" for t in tasks))
+            # what this job cost itself: a sweep's jobs share the cache, so its wall seconds
+            # include waiting and what an earlier job computed is a cache hit here
+            metrics["run.computed_seconds"] = float(
+                sum(t.get("seconds") or 0.0 for t in tasks if t.get("status") == "computed")
+            )
         jobs.append(Job(d.name, d, status, _job_values(d), metrics, man))
     jobs.sort(key=lambda j: (0, int(j.name), "") if j.name.isdigit() else (1, 0, j.name))
     if not params:  # no readable multirun.yaml: what differs between the jobs
@@ -1182,6 +1187,7 @@ def sweep_figures(sweep: Sweep) -> list[tuple[str, bytes]]:
             varying.append(n)
     if not varying:
         return []
+    trade = tradeoff_figure(sweep)
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -1242,7 +1248,7 @@ def sweep_figures(sweep: Sweep) -> list[tuple[str, bytes]]:
             fig.savefig(buf, format="png")
             part = f"_{c // PLOTS_PER_FIGURE + 1}" if len(metric_names) > PLOTS_PER_FIGURE else ""
             out.append((f"{prefix}{part}.png", buf.getvalue()))
-    return out
+    return ([trade] if trade else []) + out
 
 
 def _sweep_runs_table(sweep: Sweep, page_dir: Path) -> str:
@@ -1264,11 +1270,62 @@ def _sweep_runs_table(sweep: Sweep, page_dir: Path) -> str:
             ]
         )
     n = len(sweep.params)
+    results = [(m, h) for m, h in RESULT_COLUMNS if any(m in j.metrics for j in sweep.jobs)]
+    for row, j in zip(rows, sweep.jobs):
+        row.insert(n + 3, j.metrics.get("run.computed_seconds", ""))
+        row += [j.metrics.get(m, "") for m, _ in results]
+    head = ["job", *sweep.params, "status", "seconds", "computed s", "computed", "cached"]
     return _table(
-        ["job", *sweep.params, "status", "seconds", "computed", "cached"],
+        [*head, *[h for _, h in results]],
         rows,
-        {n + 2, n + 3, n + 4},
+        set(range(n + 2, len(head) + len(results))),
     )
+
+
+# The result figures a sweep's runs table shows beside their times, when a job has them (the
+# quality-against-cost table of METHODS.md's view selection: views, seconds, PSNR, SSIM).
+RESULT_COLUMNS = (
+    ("views.selected", "views"),
+    ("heldout.psnr_db", "held-out dB"),
+    ("heldout.ssim", "held-out SSIM"),
+    ("synth.psnr_db", "synth dB"),
+    ("synth.ssim", "synth SSIM"),
+    ("synth.coverage", "synth coverage"),
+    ("dense.fscore", "F-score"),
+)
+# The quality figures plotted against the job's computed seconds (sweep_figures' first plot).
+TRADEOFF_METRICS = ("heldout.psnr_db", "synth.psnr_db")
+
+
+def tradeoff_figure(sweep: Sweep) -> tuple[str, bytes] | None:
+    """PNG of each quality figure of :data:`TRADEOFF_METRICS` against the job's computed
+    seconds, every point labelled with its swept values; None when fewer than two finished
+    jobs have one."""
+    done = [j for j in sweep.jobs if j.status == "finished"]
+    present = [m for m in TRADEOFF_METRICS if sum(m in j.metrics for j in done) >= 2]
+    if not present:
+        return None
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(5.2 * len(present), 3.8), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    for k, m in enumerate(present):
+        ax = fig.add_subplot(1, len(present), k + 1)
+        for j in done:
+            if m not in j.metrics or "run.computed_seconds" not in j.metrics:
+                continue
+            x, y = j.metrics["run.computed_seconds"], j.metrics[m]
+            ax.plot([x], [y], "o", ms=5, color="tab:blue")
+            label = ", ".join(f"{v}" for v in (j.values.get(p, "?") for p in sweep.params))
+            ax.annotate(label, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+        ax.set_xlabel("computed seconds of the run", fontsize=8)
+        ax.set_title(f"{m} against time ({', '.join(sweep.params) or 'job'})", fontsize=9)
+        ax.tick_params(labelsize=8)
+        ax.grid(True, lw=0.3, alpha=0.6)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return ("tradeoff.png", buf.getvalue())
 
 
 def _sweep_intro(sweep: Sweep) -> str:
