@@ -147,6 +147,20 @@ def ypr_from_cam(cam_from_world: np.ndarray) -> tuple[float, float, float]:
     return yaw, pitch, roll
 
 
+def interpolate_pose(pose_a: np.ndarray, pose_b: np.ndarray, t: float) -> np.ndarray:
+    """The ``cam_from_world`` (3, 4) a fraction ``t`` (0: ``pose_a``, 1: ``pose_b``) of the way
+    between two poses: the camera centre on the straight line, the rotation by slerp (the
+    shortest rotation between the two, at constant angular speed)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    a, b = check_pose(pose_a), check_pose(pose_b)
+    t = float(t)
+    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([a[:, :3], b[:, :3]])))
+    R = slerp([t]).as_matrix()[0]
+    c = (1.0 - t) * camera_center(a) + t * camera_center(b)
+    return compose(R, -R @ c)
+
+
 def transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a (3, 4) pose to (N, 3) points."""
     pose = check_pose(pose)

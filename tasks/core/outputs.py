@@ -181,3 +181,4 @@ class SynthesizeOutput:
 
     views: dict[str, Node]  # SynthView by view name
     metrics: Node | None = None  # Metrics synth.*
+    novel: Node | None = None  # NovelPath of synthesize.novel_path (None: no novel cameras)

@@ -125,3 +125,16 @@ def test_compass_orientation_of_a_terrain_camera():
         assert np.allclose(geo.camera_center(pose), eye)
         assert np.allclose(pose[:, :3] @ pose[:, :3].T, np.eye(3))
         assert np.isclose(np.linalg.det(pose[:, :3]), 1.0)
+
+
+def test_interpolate_pose_moves_the_centre_straight_and_turns_half_way():
+    a = geo.look_at([0.0, -1.0, 0.0], [0.0, 0.0, 0.0])
+    b = geo.look_at([2.0, -1.0, 0.0], [4.0, 0.0, 0.0])
+    np.testing.assert_allclose(geo.interpolate_pose(a, b, 0.0), a, atol=1e-12)
+    np.testing.assert_allclose(geo.interpolate_pose(a, b, 1.0), b, atol=1e-12)
+    mid = geo.interpolate_pose(a, b, 0.5)
+    np.testing.assert_allclose(geo.camera_center(mid), [1.0, -1.0, 0.0], atol=1e-12)
+    full = geo.rotation_angle_deg(b[:, :3] @ a[:, :3].T)  # 63.4 deg about the world's z
+    assert geo.rotation_angle_deg(mid[:, :3] @ a[:, :3].T) == pytest.approx(full / 2, abs=1e-9)
+    assert geo.rotation_angle_deg(b[:, :3] @ mid[:, :3].T) == pytest.approx(full / 2, abs=1e-9)
+    np.testing.assert_allclose(mid[:, :3] @ mid[:, :3].T, np.eye(3), atol=1e-12)
