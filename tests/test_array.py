@@ -180,6 +180,18 @@ def test_multibaseline_recovers_a_fronto_parallel_plane():
     assert rel1.mean() > rel.mean()
 
 
+def test_diagonal_neighbours_recover_the_plane_too():
+    """The fallback neighbours of a sparse subset lie on diagonals: the warp is the same."""
+    z0 = 1.13
+    poses = grid_poses()
+    ref_rgb, _ = plane_view(poses[(2, 2)], z0)
+    nbs = [(plane_view(poses[rc], z0)[0], K, poses[rc]) for rc in ((0, 0), (4, 4), (1, 3))]
+    depth, _, _ = mb.multibaseline_depth(ref_rgb, K, poses[(2, 2)], nbs, 0.5, 3.0, MB)
+    ok = np.isfinite(depth)
+    rel = np.abs(depth[ok] / z0 - 1)
+    assert ok.mean() > 0.9 and np.median(rel) < 0.003
+
+
 def test_small_residual_rotations_are_warped_exactly():
     """SfM poses are rectified only up to small rotations: they are warped, not ignored."""
     z0 = 0.9
@@ -216,6 +228,34 @@ def test_neighbours_lie_along_rows_and_columns():
     assert mb.nearest_per_side(centre) == ["r2c1", "r2c3", "r1c2", "r3c2"]
     corner = {n for n, _, _ in found["r0c0"]}
     assert corner == {"r0c1", "r0c2", "r1c0", "r2c0"}
+
+
+def test_a_chosen_subset_finds_its_nearest_chosen_neighbours_however_far():
+    """views=array hands densify a sparse subset: the 4 corners and the centre.  Each corner's
+    neighbours are the two corners along its row and column, 4 grid positions away (the
+    centre is on neither); the centre, on no corner's row or column, takes the nearest two
+    in any direction (min_neighbours), and none without that fallback."""
+    poses = grid_poses()
+    names = [f"r{r}c{c}" for r, c in poses]
+    used = np.array([n in {"r0c0", "r0c4", "r4c0", "r4c4", "r2c2"} for n in names])
+    stack = np.stack(list(poses.values()))
+    found = mb.array_neighbours(names, stack, used, MB)
+    assert {(n, s) for n, s, _ in found["r0c0"]} == {("r0c4", "right"), ("r4c0", "down")}
+    assert {(n, s) for n, s, _ in found["r4c4"]} == {("r4c0", "left"), ("r0c4", "up")}
+    centre = found["r2c2"]
+    assert len(centre) == 2 and {n for n, _, _ in centre} <= {"r0c0", "r0c4", "r4c0", "r4c4"}
+    assert not mb.array_neighbours(names, stack, used, {**MB, "min_neighbours": 0})["r2c2"]
+    # the task accepts the diagonal pair it was planned with, not one beside row neighbours
+    step = mb.grid_step(camera_center(stack[used]))
+    pairs = [(n, poses[(int(n[1]), int(n[3]))]) for n, _, _ in centre]
+    mb.check_neighbours("r2c2", poses[(2, 2)], pairs, step, MB)
+    with pytest.raises(InputError, match="not on a row or column of r0c0"):
+        given = [(n, poses[(int(n[1]), int(n[3]))]) for n in ("r0c4", "r4c0", "r4c4")]
+        mb.check_neighbours("r0c0", poses[(0, 0)], given, step, MB)
+    # on the full grid, the nearest per side: the 4 adjacent views
+    full = mb.array_neighbours(names, np.stack(list(poses.values())), np.ones(25, bool),
+                               {**MB, "neighbours_per_side": 1})  # fmt: skip
+    assert {n for n, _, _ in full["r2c2"]} == {"r2c1", "r2c3", "r1c2", "r3c2"}
 
 
 def test_occlusion_handling_recovers_the_background_beside_an_occluder():

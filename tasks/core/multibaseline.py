@@ -109,8 +109,12 @@ def array_neighbours(
     ``poses`` (N, 3, 4) of ``names``; ``used`` (N,) bool.  A neighbour lies along the
     reference's image rows or columns (within ``max_off_axis``) at most ``max_steps`` grid
     steps away; of those, the nearest ``neighbours_per_side`` on each side (left, right, up,
-    down) are kept (0 or absent: all).  InputError when the used views are not rectified
-    (:func:`check_rectified`).
+    down) are kept (0 or absent: all).  A view with fewer than ``min_neighbours`` (absent: 0)
+    such neighbours (a sparse subset of the grid, as ``views=array`` chooses, puts views on
+    no other's row or column) takes the nearest other views in any direction within
+    ``max_steps`` until it has that many: the matching warps along any baseline, the rows and
+    columns are only the published method's choice.  InputError when the used views are not
+    rectified (:func:`check_rectified`).
     """
     idx = np.flatnonzero(np.asarray(used, bool))
     poses = np.asarray(poses, np.float64)
@@ -119,9 +123,10 @@ def array_neighbours(
     off = float(params["max_off_axis"])
     max_steps = float(params["max_steps"])
     per_side = int(params.get("neighbours_per_side", 0))
+    at_least = int(params.get("min_neighbours", 0))
     out: dict[str, list] = {}
     for i in idx:
-        found = []
+        found, diagonal = [], []
         for j in idx:
             if j == i:
                 continue
@@ -129,12 +134,13 @@ def array_neighbours(
             lat = math.hypot(b[0], b[1])
             if lat <= 1e-9 * max(step, 1e-300):
                 continue
-            if min(abs(b[0]), abs(b[1])) > off * np.linalg.norm(b):
-                continue  # diagonal
             steps = lat / step
-            if steps <= max_steps * (1 + 1e-6):
-                found.append((str(names[j]), side_of(b), float(steps)))
+            if steps > max_steps * (1 + 1e-6):
+                continue
+            nb = (str(names[j]), side_of(b), float(steps))
+            (diagonal if min(abs(b[0]), abs(b[1])) > off * np.linalg.norm(b) else found).append(nb)
         found.sort(key=lambda x: (x[2], SIDES.index(x[1])))
+        diagonal.sort(key=lambda x: (x[2], SIDES.index(x[1])))
         if per_side > 0:  # the nearest per_side on each side
             count: dict[str, int] = {}
             kept = []
@@ -143,6 +149,9 @@ def array_neighbours(
                 if count[nb[1]] <= per_side:
                     kept.append(nb)
             found = kept
+        if len(found) < at_least:
+            found = sorted(found + diagonal[: at_least - len(found)],
+                           key=lambda x: (x[2], SIDES.index(x[1])))  # fmt: skip
         out[str(names[i])] = found
     return out
 
@@ -154,16 +163,19 @@ def check_neighbours(
     step: float,
     params,
 ) -> None:
-    """InputError unless every ``(name, cam_from_world)`` of ``neighbours`` lies on the
-    reference's image rows or columns (``max_off_axis``) within ``max_steps`` grid steps of
-    ``step`` (model units): the neighbours :func:`array_neighbours` chooses."""
+    """InputError unless every ``(name, cam_from_world)`` of ``neighbours`` lies within
+    ``max_steps`` grid steps of ``step`` (model units), on the reference's image rows or
+    columns (``max_off_axis``) unless fewer than ``min_neighbours`` do: the neighbours
+    :func:`array_neighbours` chooses."""
     off, max_steps = float(params["max_off_axis"]), float(params["max_steps"])
-    for name, pose in neighbours:
-        b = baseline_in_ref(pose_ref, pose)
-        if min(abs(b[0]), abs(b[1])) > off * np.linalg.norm(b):
+    baselines = [baseline_in_ref(pose_ref, pose) for _, pose in neighbours]
+    on_axis = [min(abs(b[0]), abs(b[1])) <= off * np.linalg.norm(b) for b in baselines]
+    for (name, _), b, axial in zip(neighbours, baselines, on_axis):
+        if not axial and sum(on_axis) >= int(params.get("min_neighbours", 0)):
             raise InputError(
                 f"multibaseline: {name} is not on a row or column of {ref} in the array "
-                f"(densify.max_off_axis={off})"
+                f"(densify.max_off_axis={off}) and {ref} has {sum(on_axis)} that are "
+                f"(densify.min_neighbours={params.get('min_neighbours', 0)})"
             )
         steps = math.hypot(b[0], b[1]) / step
         if steps > max_steps * (1 + 1e-6):

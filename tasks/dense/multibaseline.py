@@ -32,7 +32,10 @@ for array cameras"):
    ``max_off_axis`` |b|) or columns (``up`` / ``down``) within ``max_steps`` grid steps (the
    grid step: the median distance of a used view to its nearest other one), the nearest
    ``neighbours_per_side`` on each side: on the full 5 x 5 grid the views within two
-   positions, on a subset of it (``views=array``) the nearest chosen views, however far.
+   positions, on a subset of it (``views=array``) the nearest chosen views, however far.  A
+   view on the row or column of fewer than ``min_neighbours`` others (a chosen view off every
+   other's row and column) takes its nearest views in any direction up to that many: the
+   warp below holds for any baseline b.
 2. Hypotheses: inverse depths rho uniform between 1 / far and 1 / near of the view's range,
    spaced so that the largest neighbour baseline moves ``disparity_step_px`` per step.  For
    neighbour n with centre ``b`` (reference frame) and a fronto-parallel plane at inverse
@@ -132,6 +135,9 @@ DEFAULT_PARAMS: dict = {
     # full 5 x 5 grid the views within 2 steps; on a sparse subset (views=array) the nearest
     # chosen ones, however far
     "neighbours_per_side": 2,
+    # a view with fewer neighbours on its rows and columns (a sparse subset: views=array) takes
+    # its nearest other views in any direction up to this many
+    "min_neighbours": 2,
     "max_rotation_deg": 0.5,  # views rotated more than this relative to each other: InputError
     "max_off_axis": 0.1,  # a neighbour is on a row (column) when |b_y| (|b_x|) <= this * |b|
     # --- matching and validity (their meaning: tasks.core.multibaseline) ---------------
@@ -382,6 +388,7 @@ VERSION = {"depth": "1", "lrcheck": "1", "metrics": "1"}
 DEPTH_KEYS = (
     "max_steps",
     "neighbours_per_side",
+    "min_neighbours",
     "max_off_axis",
     "max_rotation_deg",
     "window",
@@ -485,8 +492,8 @@ def plan_multibaseline(cfg: dict, g) -> DensifyOutput:
         near, far = float(sel.depth_min_m[i]), float(sel.depth_max_m[i])
         if not nbs or not (np.isfinite(near) and np.isfinite(far)):
             log.warning(
-                "densify: view %s has no neighbour along the array's rows or columns within "
-                "densify.max_steps=%s, or no depth range: skipped",
+                "densify: view %s has no neighbour within densify.max_steps=%s grid steps, "
+                "or no depth range: skipped",
                 name,
                 cfg["max_steps"],
             )
