@@ -20,7 +20,7 @@ from pathlib import Path
 from pipeline.artifacts import InputError, Metrics
 from pipeline.explain import format_table, plan_table
 from pipeline.graph import GraphBuilder, PlanError, PlanIncomplete
-from pipeline.runner import TaskFailed, run_graph
+from pipeline.runner import TaskFailed, run_graph, stored_compute_seconds
 from pipeline.store import Store, StoreError
 
 log = logging.getLogger("pipeline")
@@ -103,7 +103,9 @@ def _record_tasks(
     manifest: dict, g: GraphBuilder, store: Store, records: dict, failure=None
 ) -> None:
     """``manifest["tasks"]``: every planned task with its status (computed, cached, failed,
-    not run) and seconds; ``records`` from the run, plus what ran while planning."""
+    not run), seconds (this run's) and ``compute_seconds`` (what computing its result took,
+    in this run or the one that computed it: a job's cost on an empty cache is their sum);
+    ``records`` from the run, plus what ran while planning."""
     records = dict(records)
     for key, rec in g.records.items():  # computed while planning: keep that status
         if rec.get("status") == "computed":
@@ -116,8 +118,16 @@ def _record_tasks(
             if rec["status"] == "waited":  # computed by another run meanwhile
                 entry["seconds_waited"] = entry.pop("seconds")
                 entry["seconds"] = 0.0
+            cost = rec.get("compute_seconds")
+            if cost is None and rec["status"] in ("cached", "waited"):
+                cost = stored_compute_seconds(store, key)
+            if cost is not None:
+                entry["compute_seconds"] = round(float(cost), 4)
         elif store.exists(key):
             entry.update(status="cached", seconds=0.0)
+            cost = stored_compute_seconds(store, key)
+            if cost is not None:
+                entry["compute_seconds"] = round(cost, 4)
         else:
             entry.update(
                 status="failed" if failure and failure.key == key else "not run", seconds=0.0

@@ -1155,6 +1155,12 @@ def read_sweep(sweep_dir: Path, current: tuple[Path, dict] | None = None) -> Swe
             metrics["run.computed_seconds"] = float(
                 sum(t.get("seconds") or 0.0 for t in tasks if t.get("status") == "computed")
             )
+            # what the job costs on an empty cache: every task's own compute seconds, whichever
+            # job computed it (the figure to compare configurations by)
+            if any("compute_seconds" in t for t in tasks):
+                metrics["run.cost_seconds"] = float(
+                    sum(t.get("compute_seconds") or 0.0 for t in tasks)
+                )
         jobs.append(Job(d.name, d, status, _job_values(d), metrics, man))
     jobs.sort(key=lambda j: (0, int(j.name), "") if j.name.isdigit() else (1, 0, j.name))
     if not params:  # no readable multirun.yaml: what differs between the jobs
@@ -1273,8 +1279,10 @@ def _sweep_runs_table(sweep: Sweep, page_dir: Path) -> str:
     results = [(m, h) for m, h in RESULT_COLUMNS if any(m in j.metrics for j in sweep.jobs)]
     for row, j in zip(rows, sweep.jobs):
         row.insert(n + 3, j.metrics.get("run.computed_seconds", ""))
+        row.insert(n + 4, j.metrics.get("run.cost_seconds", ""))
         row += [j.metrics.get(m, "") for m, _ in results]
-    head = ["job", *sweep.params, "status", "seconds", "computed s", "computed", "cached"]
+    head = ["job", *sweep.params, "status", "seconds", "computed s", "cost s", "computed",
+            "cached"]  # fmt: skip
     return _table(
         [*head, *[h for _, h in results]],
         rows,
@@ -1293,14 +1301,15 @@ RESULT_COLUMNS = (
     ("synth.coverage", "synth coverage"),
     ("dense.fscore", "F-score"),
 )
-# The quality figures plotted against the job's computed seconds (sweep_figures' first plot).
+# The quality figures plotted against the job's cost (sweep_figures' first plot).
 TRADEOFF_METRICS = ("heldout.psnr_db", "synth.psnr_db")
 
 
 def tradeoff_figure(sweep: Sweep) -> tuple[str, bytes] | None:
-    """PNG of each quality figure of :data:`TRADEOFF_METRICS` against the job's computed
-    seconds, every point labelled with its swept values; None when fewer than two finished
-    jobs have one."""
+    """PNG of each quality figure of :data:`TRADEOFF_METRICS` against the job's cost
+    (``run.cost_seconds``: its tasks' compute seconds, whichever job computed them; a run
+    whose manifest predates them: its computed seconds), every point labelled with its swept
+    values; None when fewer than two finished jobs have one."""
     done = [j for j in sweep.jobs if j.status == "finished"]
     present = [m for m in TRADEOFF_METRICS if sum(m in j.metrics for j in done) >= 2]
     if not present:
@@ -1313,13 +1322,14 @@ def tradeoff_figure(sweep: Sweep) -> tuple[str, bytes] | None:
     for k, m in enumerate(present):
         ax = fig.add_subplot(1, len(present), k + 1)
         for j in done:
-            if m not in j.metrics or "run.computed_seconds" not in j.metrics:
+            x = j.metrics.get("run.cost_seconds", j.metrics.get("run.computed_seconds"))
+            if m not in j.metrics or x is None:
                 continue
-            x, y = j.metrics["run.computed_seconds"], j.metrics[m]
+            y = j.metrics[m]
             ax.plot([x], [y], "o", ms=5, color="tab:blue")
             label = ", ".join(f"{v}" for v in (j.values.get(p, "?") for p in sweep.params))
             ax.annotate(label, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
-        ax.set_xlabel("computed seconds of the run", fontsize=8)
+        ax.set_xlabel("seconds of its tasks (cost on an empty cache)", fontsize=8)
         ax.set_title(f"{m} against time ({', '.join(sweep.params) or 'job'})", fontsize=9)
         ax.tick_params(labelsize=8)
         ax.grid(True, lw=0.3, alpha=0.6)

@@ -306,7 +306,9 @@ def execute(spec: TaskSpec, *upstream_records) -> dict:
     """Run one task unless its result is in the store; return its record.
 
     Records: ``{"key", "status", "seconds"}`` with status ``computed``, ``cached`` or
-    ``waited`` (another run computed it while this one waited on its lease).  With
+    ``waited`` (another run computed it while this one waited on its lease); computed and
+    cached ones also ``compute_seconds``, what computing the result took (for a cached one,
+    in the run that computed it; None when its record has none).  With
     ``keep_going`` a failure is returned as status ``failed`` with the :class:`TaskFailed`
     under ``"failure"``, and a task whose inputs failed returns ``not run`` without running.
     """
@@ -329,7 +331,8 @@ def _execute(spec: TaskSpec) -> dict:
         raise TaskFailed(spec.label, spec.key, spec.describes, str(exc), True, "") from None
     if store.exists(spec.key):
         log.info("cache hit %s", spec.key, extra=_TASK_EVENT)
-        return {"key": spec.key, "status": "cached", "seconds": 0.0}
+        return {"key": spec.key, "status": "cached", "seconds": 0.0,
+                "compute_seconds": stored_compute_seconds(store, spec.key)}  # fmt: skip
     try:
         lease, waited = acquire_or_wait(
             store, spec.key, spec.label, spec.lease_ttl_s, spec.lease_wait_s
@@ -351,6 +354,12 @@ def _execute(spec: TaskSpec) -> dict:
         return _compute(spec, store)
     finally:
         lease.release()
+
+
+def stored_compute_seconds(store: Store, key: str) -> float | None:
+    """The seconds computing ``key``'s stored result took (whichever run computed it)."""
+    info = store.info(key) or {}
+    return float(info["seconds"]) if "seconds" in info else None
 
 
 def _compute(spec: TaskSpec, store: Store) -> dict:
@@ -407,7 +416,7 @@ def _compute(spec: TaskSpec, store: Store) -> dict:
         log.info("%s was published by another run meanwhile; using that copy", spec.label)
         return {"key": spec.key, "status": "cached", "seconds": 0.0}
     log.info("done %s in %.2f s", spec.label, seconds, extra=_TASK_EVENT)
-    return {"key": spec.key, "status": "computed", "seconds": seconds}
+    return {"key": spec.key, "status": "computed", "seconds": seconds, "compute_seconds": seconds}
 
 
 def index_entry(node: Node, g: GraphBuilder) -> dict:

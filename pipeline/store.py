@@ -354,6 +354,26 @@ class Store:
             raise StoreError(f"{ref}: no such result")
         return _read_group(self._zarr_remote(target, read_only=True), target)
 
+    def info(self, key: str) -> dict | None:
+        """The ``info`` a complete result was written with (``label``, ``seconds``: what
+        computing it took), from its metadata alone (no array is read); None when the result
+        is absent or its metadata unreadable."""
+        try:
+            if self.is_local:
+                path = self._local_path(key)
+                if not (path / COMPLETE).is_file():
+                    return None
+                zstore = zarr.storage.LocalStore(path, read_only=True)
+            else:
+                target = self._ref_target(self._ref_path(key))
+                if target is None:
+                    return None
+                zstore = self._zarr_remote(target, read_only=True)
+            meta = zarr.open_group(zstore, mode="r").attrs.get("pipeline") or {}
+            return json.loads(meta["info"]) if meta.get("complete") else None
+        except Exception:  # noqa: BLE001 - a damaged result is read (and reported) elsewhere
+            return None
+
     def _ref_target(self, ref: str) -> str | None:
         self._fresh(ref)
         try:

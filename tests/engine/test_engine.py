@@ -82,6 +82,23 @@ def test_second_run_is_all_cached_and_writes_manifest(tmp_path):
     assert metrics["toy.total"] == pytest.approx(3 * 6 + 3 * 3)
 
 
+def test_a_cache_hit_records_what_computing_it_took(tmp_path):
+    """run.json: a cached task's compute_seconds are those of the run that computed it, so
+    that a sweep job's cost on an empty cache is the sum over its tasks."""
+    cfg = toy.config(tmp_path / "cache")
+    m1 = run(cfg, tmp_path / "run1")
+    m2 = run(cfg, tmp_path / "run2")
+    first = {t["key"]: t for t in m1["tasks"]}
+    for t in m2["tasks"]:
+        assert t["status"] == "cached" and t["seconds"] == 0.0
+        assert t["compute_seconds"] == pytest.approx(first[t["key"]]["seconds"], abs=1e-3)
+        assert first[t["key"]]["compute_seconds"] == first[t["key"]]["seconds"]
+    store = Store(tmp_path / "cache")
+    assert store.info("toy.nothing-000") is None
+    key = m2["tasks"][0]["key"]
+    assert store.info(key)["seconds"] == pytest.approx(first[key]["seconds"], abs=1e-3)
+
+
 def test_param_change_reruns_only_dependents(tmp_path):
     root = tmp_path / "cache"
     run(toy.config(root), tmp_path / "r1")

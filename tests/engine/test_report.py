@@ -745,8 +745,10 @@ def test_sweep_plots_a_second_parameter_as_lines_and_categories(tmp_path):
 
 def test_sweep_runs_table_shows_cost_and_quality_with_a_tradeoff_plot(tmp_path):
     """A sweep over view counts: the runs table holds, per job, the seconds its own tasks
-    took (not the cache hits) beside the views used and the held-out PSNR / SSIM, and a plot
-    sets the PSNR against those seconds (the table of METHODS.md's view selection)."""
+    took (not the cache hits) and its cost on an empty cache (every task's compute seconds,
+    the cache hits' from the job that computed them) beside the views used and the held-out
+    PSNR / SSIM, and a plot sets the PSNR against that cost (the table of METHODS.md's view
+    selection)."""
     sweep = tmp_path / "sweep"
     _multirun(sweep, ["+experiment=array", "views.n=4,7,25"])
     figures_in = [(4, 8.5, 27.1, 0.91), (7, 20.0, 27.6, 0.93), (25, 90.0, 27.5, 0.92)]
@@ -755,26 +757,30 @@ def test_sweep_runs_table_shows_cost_and_quality_with_a_tradeoff_plot(tmp_path):
         m = {"views.selected": n, "heldout.psnr_db": psnr, "heldout.ssim": ssim}
         (job / "metrics.json").write_text(json.dumps(m))
         tasks = [
-            {"name": "densify.a", "status": "computed", "seconds": secs - 0.5},
-            {"name": "mesh.b", "status": "computed", "seconds": 0.5},
-            {"name": "dataset.render", "status": "cached", "seconds": 40.0},
-        ]
+            {"name": "densify.a", "status": "computed", "seconds": secs - 0.5,
+             "compute_seconds": secs - 0.5},
+            {"name": "mesh.b", "status": "computed", "seconds": 0.5, "compute_seconds": 0.5},
+            {"name": "dataset.render", "status": "cached", "seconds": 0.0,
+             "compute_seconds": 40.0},
+        ]  # fmt: skip
         (job / "run.json").write_text(
             json.dumps({"tasks": tasks, "exports": {}, "config": {}, "seconds": secs + 3})
         )
     s = report.read_sweep(sweep)
     assert [j.metrics["run.computed_seconds"] for j in s.jobs] == [8.5, 20.0, 90.0]
+    assert [j.metrics["run.cost_seconds"] for j in s.jobs] == [48.5, 60.0, 130.0]
     names = [f for f, _ in report.sweep_figures(s)]
     assert names[0] == "tradeoff.png" and "heldout.png" in names
     page = report.write_sweep_report(sweep).read_text()
     runs = page[page.index("id='runs'") : page.index("id='plots'")]
-    for head in ("computed s", "views", "held-out dB", "held-out SSIM"):
+    for head in ("computed s", "cost s", "views", "held-out dB", "held-out SSIM"):
         assert f'<th class="num">{head}</th>' in runs, head
     assert "synth dB" not in runs  # no job has it
     row = runs.split("<tr>")[3].split("</tr>")[0]  # header, job 0, job 1
     cells = [c.split(">", 1)[1] for c in row.split("</td>")[:-1]]
     assert cells[0] == "1"
-    assert cells[4:] == ["20", "2", "1", "7", "27.6", "0.93"]  # computed s, tasks, results
+    # computed s, cost s, tasks computed and cached, results
+    assert cells[4:] == ["20", "60", "2", "1", "7", "27.6", "0.93"]
 
 
 # ------------------------------------------------------------------------------------------
