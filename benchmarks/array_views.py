@@ -1,25 +1,30 @@
-"""Benchmark: how few of the 5 x 5 array's views reproduce the result of all 25 (fixed patterns).
+"""Benchmark: how few of the 5 x 5 array's views reproduce the result of all 25.
 
 Usage (from the repository root)::
 
     .venv/bin/python benchmarks/array_views.py                        # 640 x 480
     .venv/bin/python benchmarks/array_views.py dataset.width=320 dataset.height=240
 
-Runs ``python -m pipeline +experiment=array`` with ``views.subset`` set to fixed patterns of
-the grid, on one cache (the renders are shared; everything from the depth maps on is computed
-for each pattern):
+Runs, as a user does, the sweep
 
-* 4: the corners;
-* 7: the corners, the centre and the middle of the left and right columns;
-* 11: the 3 x 3 pattern of every other row and column, and the centre row's two others;
-* 25: every view;
+    python -m pipeline -m +experiment=array views=array views.n=4,7,11,25 \\
+        views.choice=fixed,adaptive
 
-with ``densify.max_steps=4`` (the corners' row and column neighbours are 4 grid steps away).
-Prints per pattern the run's wall seconds (renders cached), the synthesised held-out views'
-PSNR, SSIM and coverage (``synthesize=dibr``: DIBR from the subset's depth maps), the
-textured mesh's held-out PSNR and SSIM, and the fused cloud's F-score: the table of
-METHODS.md's "Adaptive view selection for array cameras" (n, seconds, PSNR, SSIM; published
-4 views 8.1 s 26.40 dB, 7: 26.8 s 26.93 dB, 11: 70.6 s 27.03 dB, 25: 373 s 26.97 dB).
+on one cache whose renders are made first (so that no job's time holds them): for each n the
+fixed pattern of n views (4 corners; 7: the corners, the centre and the middle of the outer
+columns; 11; all 25) and the adaptive choice of at most n views (``views=array``: a coarse
+pass of every view's depth at 160 px wide, then from the corners the view worst predicted by
+DIBR until n views or every other view within ``views.tol``).  Everything from the choice on
+(depth maps, fusion, Poisson, MRF texture, the held-out renders and syntheses) is computed
+for each job; what two jobs share is a cache hit, as in any sweep.
+
+Prints per job the views used, its cost on an empty cache (the compute seconds of its tasks,
+whichever job computed them, without the renders; and the view-dependent part: the views and
+densify stages), the 4 held-out cameras' PSNR and SSIM of the textured
+mesh (``evaluate=heldout``) and of DIBR from the chosen views' depth (``synthesize=dibr``):
+the table of METHODS.md's "Adaptive view selection for array cameras" (n, seconds, PSNR;
+published 4 views 8.1 s 26.40 dB, 7: 26.8 s 26.93 dB, 11: 70.6 s 27.03 dB, 25: 373 s
+26.97 dB).  The sweep's own ``report.html`` holds the same table and its plots.
 """
 
 from __future__ import annotations
@@ -29,20 +34,31 @@ import json
 import time
 from pathlib import Path
 
-from _sweep import run_pipeline
+from _sweep import run_pipeline, run_pipeline_sweep
+
+VIEW_STAGES = ("views", "densify")
 
 
-def grid(*rc) -> list[str]:
-    return [f"grid_r{r}_c{c}" for r, c in rc]
-
-
-CORNERS = [(0, 0), (0, 4), (4, 0), (4, 4)]
-PATTERNS = {
-    4: grid(*CORNERS),
-    7: grid(*CORNERS, (2, 2), (2, 0), (2, 4)),
-    11: grid(*[(r, c) for r in (0, 2, 4) for c in (0, 2, 4)], (2, 1), (2, 3)),
-    25: None,
-}
+def job_row(job: Path) -> dict:
+    m = json.loads((job / "metrics.json").read_text())
+    run = json.loads((job / "run.json").read_text())
+    overrides = (job / ".hydra" / "overrides.yaml").read_text()
+    # each task's own compute seconds, whichever job computed it (two jobs that choose the
+    # same views share their depth maps): the job's cost on an empty cache, renders excluded
+    tasks = [t for t in run["tasks"] if t.get("stage") != "dataset"]
+    cost = [float(t.get("compute_seconds") or 0.0) for t in tasks]
+    return {
+        "choice": "adaptive" if "views.choice=adaptive" in overrides else "fixed",
+        "n": next(o.split("=")[1] for o in overrides.split() if o.startswith("views.n=")),
+        "views": m.get("views.selected"),
+        "seconds": sum(cost),
+        "view_seconds": sum(c for t, c in zip(tasks, cost) if t.get("stage") in VIEW_STAGES),
+        "mesh_db": m.get("heldout.psnr_db"),
+        "mesh_ssim": m.get("heldout.ssim"),
+        "synth_db": m.get("synth.psnr_db"),
+        "synth_ssim": m.get("synth.ssim"),
+        "coverage": m.get("synth.coverage"),
+    }
 
 
 def main() -> None:
@@ -51,34 +67,43 @@ def main() -> None:
     ap.add_argument("extra", nargs="*", help="more overrides, e.g. cache.root=/tmp/cache")
     args = ap.parse_args()
     out = Path(args.out or f"/tmp/array_views_{int(time.time())}")
-    base = ["+experiment=array", "densify.max_steps=4"]
-    # the renders first, so that every pattern's time leaves them out
+    # the renders first, so that no job's time holds them
     later = ["~densify", "~fuse", "~mesh", "~texture", "~evaluate", "~synthesize"]
     run_pipeline(["+experiment=array", *args.extra, *later, f"hydra.run.dir={out / 'renders'}"])
-    rows = []
-    for n, names in PATTERNS.items():
-        subset = "all" if names is None else "[" + ",".join(names) + "]"
-        run_dir = out / f"n{n}"
-        seconds = run_pipeline(
-            [*base, f"views.subset={subset}", *args.extra, f"hydra.run.dir={run_dir}"]
-        )
-        rows.append((n, seconds, json.loads((run_dir / "metrics.json").read_text())))
-    head = ["views", "run s", "synth dB", "SSIM", "coverage", "mesh dB", "mesh SSIM", "F-score"]
-    print("\n+experiment=array, 4 held-out cameras, fixed patterns (views.subset)")
-    print(" | ".join(f"{h:>9}" for h in head))
-    for n, seconds, m in rows:
-        cells = [
-            f"{n}",
-            f"{seconds:.0f}",
-            f"{m['synth.psnr_db']:.2f}",
-            f"{m['synth.ssim']:.3f}",
-            f"{m['synth.coverage']:.3f}",
-            f"{m['heldout.psnr_db']:.2f}",
-            f"{m['heldout.ssim']:.3f}",
-            f"{m.get('dense.fscore', float('nan')):.3f}",
+    sweep = out / "sweep"
+    run_pipeline_sweep(
+        [
+            "+experiment=array",
+            "views=array",
+            "views.n=4,7,11,25",
+            "views.choice=fixed,adaptive",
+            *args.extra,
+            f"hydra.sweep.dir={sweep}",
         ]
-        print(" | ".join(f"{c:>9}" for c in cells))
-    print(f"run folders: {out}")
+    )
+    jobs = sorted((d for d in sweep.iterdir() if d.name.isdigit()), key=lambda d: int(d.name))
+    rows = [job_row(j) for j in jobs]
+    head = ["choice", "n", "views", "run s", "depth s", "mesh dB", "SSIM", "synth dB", "SSIM",
+            "coverage"]  # fmt: skip
+    print("\n+experiment=array views=array, 4 held-out cameras (seconds: the job's tasks'")
+    print("compute seconds without the renders, its cost alone on an empty cache; depth s: the")
+    print("views and densify stages)")
+    print(" | ".join(f"{h:>8}" for h in head))
+    for r in rows:
+        cells = [
+            r["choice"],
+            r["n"],
+            f"{r['views']}",
+            f"{r['seconds']:.0f}",
+            f"{r['view_seconds']:.0f}",
+            f"{r['mesh_db']:.2f}",
+            f"{r['mesh_ssim']:.3f}",
+            f"{r['synth_db']:.2f}",
+            f"{r['synth_ssim']:.3f}",
+            f"{r['coverage']:.3f}",
+        ]
+        print(" | ".join(f"{c:>8}" for c in cells))
+    print(f"sweep report: {sweep / 'report.html'}")
 
 
 if __name__ == "__main__":
