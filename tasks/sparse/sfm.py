@@ -54,8 +54,12 @@ Matching: which pairs (``sfm.method``, :func:`image_pairs`)
       does not return its results, and matching through it would hide the pair selection
       (and its determinism) inside COLMAP's threads, so the coarse pass is ours.
       ``Matches.method`` records the method used (``auto`` resolved).
-    * Spatial matching by known poses or GPS is not offered: ``sfm=colmap`` estimates the
-      poses, and the built-in scene's known poses are its ground truth, not an input.
+    * ``spatial``: where the poses are an input (``sfm=known_poses``: a calibrated rig, a
+      camera array, a COLMAP model or Middlebury cameras beside the photos), each view with
+      its ``spatial_neighbors`` (10) nearest cameras by centre: at most 10 n pairs, and the
+      pairs that see the same part of the scene (COLMAP's spatial matcher does the same with
+      GPS priors).  InputError where the poses are not known.  ``auto`` does not choose it:
+      the built-in scene's known poses are its ground truth, which ``sfm=colmap`` estimates.
 
     Measured on the built-in scene at 320x240 (fx = fy = 262.5), SIFT defaults, one thread,
     2 cores shared with other work (2026-12-17); pairs tried, matching seconds (the coarse
@@ -150,7 +154,8 @@ DEFAULT_PARAMS: dict = {
     # "auto": exhaustive up to exhaustive_max_views views, retrieval above (module docstring,
     # "Matching"); "exhaustive": all pairs; "sequential": neighbours in view order;
     # "retrieval": each view with its retrieval_neighbors most similar views (a coarse pass
-    # over a vocabulary of the data set's own SIFT descriptors)
+    # over a vocabulary of the data set's own SIFT descriptors); "spatial" (known poses): each
+    # view with its spatial_neighbors nearest cameras
     "method": "auto",
     "exhaustive_max_views": 50,  # auto: exhaustive up to this many views, retrieval above
     "retrieval_neighbors": 20,  # retrieval: most similar views matched with each view
@@ -158,6 +163,7 @@ DEFAULT_PARAMS: dict = {
     "overlap": 10,  # sequential: match view i with i+1 .. i+overlap
     "quadratic_overlap": True,  # sequential: also i+2, i+4, i+8, ... (2^k for k < overlap)
     "loop": False,  # sequential: also wrap around the end of the sequence (a ring of views)
+    "spatial_neighbors": 10,  # spatial: each view with this many nearest known cameras
     "max_ratio": 0.8,  # Lowe's ratio test on descriptor distances
     "max_distance": 0.7,  # maximum descriptor distance of a match
     "cross_check": True,  # keep only mutual nearest neighbours
@@ -721,7 +727,7 @@ def extract_features(image: ImageArtifact, K: np.ndarray | None, params: dict) -
 # ------------------------------------------------------------------------------------------
 
 
-METHODS = ("auto", "exhaustive", "sequential", "retrieval")
+METHODS = ("auto", "exhaustive", "sequential", "retrieval", "spatial")
 
 # The coarse pass of ``retrieval`` (constants: they are part of the code, as its version is).
 RETRIEVAL_FEATURES = 1024  # descriptors per view, evenly spread over its list
@@ -742,18 +748,34 @@ def resolve_method(n: int, params: dict) -> str:
 
 
 def image_pairs(
-    n: int, params: dict, features: Sequence[Features] | None = None
+    n: int,
+    params: dict,
+    features: Sequence[Features] | None = None,
+    centres: np.ndarray | None = None,
 ) -> list[tuple[int, int]]:
     """(i, j), i < j, sorted: the view pairs to match (:func:`resolve_method`).
 
     ``exhaustive``: all n (n - 1) / 2 pairs.  ``sequential``: i with i + 1 .. i + overlap
     (and i + 2^k with ``quadratic_overlap``; around the end with ``loop``).  ``retrieval``:
     :func:`retrieval_pairs` of ``features`` (needed then), at most n * retrieval_neighbors
-    pairs."""
+    pairs.  ``spatial``: i with its ``spatial_neighbors`` nearest of the known camera
+    ``centres`` (N, 3) (needed then; ties by index)."""
     p = params
     method = resolve_method(n, p)
     if method == "exhaustive":
         return [(i, j) for i in range(n) for j in range(i + 1, n)]
+    if method == "spatial":
+        C = None if centres is None else np.asarray(centres, np.float64)
+        if C is None or C.shape != (n, 3) or not np.all(np.isfinite(C)):
+            raise ValueError(f"spatial pairs need the {n} views' known camera centres")
+        k = min(int(p["spatial_neighbors"]), n - 1)
+        d = np.linalg.norm(C[:, None] - C[None], axis=-1)
+        np.fill_diagonal(d, np.inf)
+        pairs = set()
+        for i in range(n):
+            for j in np.argsort(d[i], kind="stable")[:k]:
+                pairs.add((min(i, int(j)), max(i, int(j))))
+        return sorted(pairs)
     if method == "retrieval":
         if features is None or len(features) != n:
             raise ValueError(f"retrieval pairs need the {n} views' features")
@@ -912,13 +934,15 @@ def match_features(
     params: dict,
     K: list | np.ndarray | None = None,
     progress: Progress = None,
+    centres: np.ndarray | None = None,
 ) -> Matches:
     """Match SIFT descriptors between view pairs and verify them geometrically (pycolmap).
 
     ``K``: None, one (3, 3) K for all views, or per-view K (list / (N, 3, 3), NaN where
     unknown), our convention.  Pairs whose two views both have a known K are verified with an
     essential matrix (config CALIBRATED); the others with a fundamental matrix.  Pairs come
-    from :func:`image_pairs` (``method`` auto / exhaustive / sequential / retrieval;
+    from :func:`image_pairs` (``method`` auto / exhaustive / sequential / retrieval /
+    spatial, which needs the known camera ``centres`` (N, 3);
     ``Matches.method`` is the one used, ``auto`` resolved) and are sent to pycolmap's
     ``match_image_pairs`` in batches of ``pairs_per_batch`` so that ``progress`` gets a line
     after each batch; results do not depend on the batching (RANSAC is reseeded per pair).
@@ -928,7 +952,7 @@ def match_features(
     names = _unique_names([f.name for f in features])
     method = resolve_method(n, p)
     t0 = time.perf_counter()
-    pairs = image_pairs(n, p, features)
+    pairs = image_pairs(n, p, features, centres)
     log.info(
         "matching %d views: %s%s, %d pairs in %.1f s",
         n,
@@ -1531,6 +1555,7 @@ MATCH_KEYS = (
     "overlap",
     "quadratic_overlap",
     "loop",
+    "spatial_neighbors",
     "max_ratio",
     "max_distance",
     "cross_check",
@@ -1601,7 +1626,18 @@ def _extract_task(params, image: ImageArtifact) -> Features:
 
 @task("sfm.match", version=VERSION["match"], reads=MATCH_KEYS)
 def _match_task(params, features: list, meta: DatasetMeta, progress=None) -> Matches:
-    return match_features(_usable(features, meta), params, K=meta.K, progress=progress)
+    centres = None
+    if params["method"] == "spatial":
+        if not meta.poses_known:
+            raise InputError(
+                "sfm.method=spatial matches each view with its nearest known cameras, but "
+                "the data set gives no poses (a rig, a COLMAP model or Middlebury cameras "
+                "beside the photos); use sfm.method=auto"
+            )
+        centres = camera_center(np.asarray(meta.cam_from_world, np.float64))
+    return match_features(
+        _usable(features, meta), params, K=meta.K, progress=progress, centres=centres
+    )
 
 
 @task("sfm.map", version=VERSION["map"], reads=MAP_KEYS)

@@ -370,6 +370,23 @@ def test_image_pairs():
         pairs(3, method="vocab")
 
 
+def test_spatial_pairs_join_each_known_camera_to_its_nearest():
+    """A 5 x 5 grid of known cameras 4 cm apart, in any list order, 4 neighbours each: the 40
+    pairs one grid step apart, and for the border views, whose 4 nearest reach farther, the
+    diagonals and two-step pairs: nothing farther than 2 steps, no view in fewer than 4."""
+    rc = [(r, c) for r in range(5) for c in range(5)]
+    order = np.random.default_rng(3).permutation(25)
+    centres = np.array([[0.04 * rc[k][1], 0.04 * rc[k][0], 0.0] for k in order])
+    params = only(sfm.MATCH_KEYS, method="spatial", spatial_neighbors=4)
+    pairs = sfm.image_pairs(25, params, centres=centres)
+    steps = [float(np.linalg.norm(centres[i] - centres[j])) / 0.04 for i, j in pairs]
+    assert sum(abs(s - 1) < 1e-9 for s in steps) == 40 and max(steps) <= 2 + 1e-9
+    assert min(np.bincount(np.ravel(pairs), minlength=25)) >= 4 and len(pairs) <= 100
+    assert len(sfm.image_pairs(25, {**params, "spatial_neighbors": 100}, centres=centres)) == 300
+    with pytest.raises(ValueError, match="known camera centres"):
+        sfm.image_pairs(25, params)
+
+
 def ring_features(n: int, order=None, per_landmark: int = 8, seed: int = 0) -> list:
     """Features of n views on a ring: view i sees landmarks i-2 .. i+2 (mod n), each landmark
     ``per_landmark`` SIFT-like descriptors (uint8), with a little noise per view.  Ring
