@@ -114,30 +114,37 @@ def forward_warp_depth(
     Kd = np.asarray(K_dst, np.float64)
     ax, ay, az = _pixel_map(Kd @ R @ np.linalg.inv(K_src), ws, hs)
     b = (Kd @ t).astype(np.float32)
-    ok = np.isfinite(z) & (z > 0)
-    zf = z[ok]
-    pz = zf * az[ok] + b[2]
-    front = pz > 1e-6
-    zf, pz = zf[front], pz[front]
+    with np.errstate(invalid="ignore"):
+        idx = np.flatnonzero((z > 0) & (z < np.inf))  # NaN compares False
+    zf = z.reshape(-1)[idx]
+    pz = zf * az.reshape(-1)[idx] + b[2]
+    front = np.flatnonzero(pz > 1e-6)
+    zf, pz, idx = zf[front], pz[front], idx[front]
     inv = 1.0 / pz
-    u = (zf * ax[ok][front] + b[0]) * inv
-    v = (zf * ay[ok][front] + b[1]) * inv
+    u = (zf * ax.reshape(-1)[idx] + b[0]) * inv
+    v = (zf * ay.reshape(-1)[idx] + b[1]) * inv
     inside = (u > -1.0) & (u < width) & (v > -1.0) & (v < height)
     u, v, pz = u[inside], v[inside], pz[inside]
     # pad by one pixel on each side so that the 2 x 2 footprint needs no bounds checks
     wp = width + 2
     near = np.full((height + 2) * wp, np.inf, np.float32)  # each sample at its nearest pixel
     np.minimum.at(
-        near, (np.rint(v).astype(np.int64) + 1) * wp + np.rint(u).astype(np.int64) + 1, pz
+        near, (np.rint(v).astype(np.int32) + 1) * wp + np.rint(u).astype(np.int32) + 1, pz
     )
-    splat = np.full((height + 2) * wp, np.inf, np.float32)  # and over its 2 x 2 footprint
-    base = (np.floor(v).astype(np.int64) + 1) * wp + np.floor(u).astype(np.int64) + 1
-    for off in (0, 1, wp, wp + 1):
-        np.minimum.at(splat, base + off, pz)
+    # and over its 2 x 2 footprint: the nearest sample whose footprint's top-left pixel is
+    # here, then the 2 x 2 minimum of that (one scatter instead of four)
+    corner = np.full((height + 2) * wp, np.inf, np.float32)
+    np.minimum.at(
+        corner, (np.floor(v).astype(np.int32) + 1) * wp + np.floor(u).astype(np.int32) + 1, pz
+    )
+    corner = corner.reshape(height + 2, wp)
+    splat = corner.copy()
+    np.minimum(splat[:, 1:], corner[:, :-1], out=splat[:, 1:])
+    np.minimum(splat[1:], splat[:-1].copy(), out=splat[1:])
     # the footprint only fills what no sample hit: it would grow the foreground by a pixel
     # over the background at every depth edge
-    out = np.where(np.isfinite(near), near, splat)
-    out = out.reshape(height + 2, wp)[1:-1, 1:-1].copy()
+    near = near.reshape(height + 2, wp)
+    out = np.where(np.isfinite(near), near, splat)[1:-1, 1:-1].copy()
     out[np.isinf(out)] = np.nan
     if fill_cracks:
         out = _fill_cracks(out)
@@ -170,6 +177,23 @@ def agree(z: np.ndarray, z_ref: np.ndarray, depth_tol: float, inv_tol: float = 0
         return np.abs(z - z_ref) <= z_ref * (depth_tol + inv_tol * z_ref)
 
 
+def _sort_small_axis0(z: np.ndarray) -> None:
+    """Sort (k, ...) ``z`` along its first axis in place: for the few sources of a synthesis
+    an odd-even transposition network of elementwise minima and maxima (k rounds of
+    compare-exchanges, each over contiguous planes) is several times faster than
+    ``np.sort(axis=0)``, whose k-element sorts stride across the planes."""
+    k = len(z)
+    if k > 8:
+        z.sort(axis=0)
+        return
+    lo = np.empty_like(z[0])
+    for r in range(k):
+        for i in range(r % 2, k - 1, 2):
+            np.minimum(z[i], z[i + 1], out=lo)
+            np.maximum(z[i], z[i + 1], out=z[i + 1])
+            z[i] = lo
+
+
 def merge_depths(warped: np.ndarray, depth_tol: float, inv_tol: float = 0.0) -> np.ndarray:
     """(k, H, W) warped depths of k sources (NaN: none) to one (H, W) target depth.
 
@@ -179,18 +203,22 @@ def merge_depths(warped: np.ndarray, depth_tol: float, inv_tol: float = 0.0) -> 
     z = np.asarray(warped, np.float32)
     if z.ndim != 3:
         raise ValueError(f"{z.shape=} but expected (k, H, W)")
-    zs = np.sort(np.where(np.isfinite(z), z, np.inf), axis=0)  # nearest first, inf last
+    zs = np.where(np.isnan(z), np.float32(np.inf), z)
+    _sort_small_axis0(zs)  # nearest first, inf last
     if len(zs) == 1:
         out = zs[0]
     else:
-        count = np.zeros(zs.shape, np.int16)
-        for i in range(len(zs)):  # inf - inf (neither has a depth) is NaN: no agreement
-            count[i] = agree(zs, zs[i], depth_tol, inv_tol).sum(axis=0)
-        count[~np.isfinite(zs)] = 0
-        supported = count >= 2
-        first = np.argmax(supported, axis=0)
-        pick = np.where(supported.any(axis=0), first, 0)
-        out = np.take_along_axis(zs, pick[None], axis=0)[0]
+        # sorted: another depth agrees with zs[i] (within its tolerance) exactly when one of
+        # its sorted neighbours zs[i - 1], zs[i + 1] does, as they lie between it and any
+        # other; inf - inf is NaN: no agreement.  The nearest supported one wins.
+        out = zs[0].copy()
+        for i in range(len(zs) - 1, -1, -1):  # the nearest last, so that it wins
+            support = np.zeros(out.shape, bool)  # no depth (inf): no tolerance either
+            if i > 0:
+                support |= agree(zs[i - 1], zs[i], depth_tol, inv_tol)
+            if i + 1 < len(zs):
+                support |= agree(zs[i + 1], zs[i], depth_tol, inv_tol)
+            np.copyto(out, zs[i], where=support & np.isfinite(zs[i]))
     out = out.astype(np.float32)
     out[~np.isfinite(out)] = np.nan
     return out
@@ -227,10 +255,13 @@ def backward_colour(
     Ki, Kd = np.asarray(source.K_image), np.asarray(source.K_depth)
 
     def pixels(Kx):
-        u = (Kx[0, 0] * xn + Kx[0, 1] * yn + Kx[0, 2]).astype(np.float32)
-        v = (Kx[1, 1] * yn + Kx[1, 2]).astype(np.float32)
-        u[~valid] = -10.0  # outside: remap's border
-        v[~valid] = -10.0
+        # Python floats: float32 arithmetic (a NumPy float64 scalar would make it float64)
+        f, s, c, g, e = (float(Kx[0, 0]), float(Kx[0, 1]), float(Kx[0, 2]), float(Kx[1, 1]),
+                         float(Kx[1, 2]))  # fmt: skip
+        u = f * xn + (s * yn + c)
+        v = g * yn + e
+        np.copyto(u, np.float32(-10.0), where=~valid)  # outside: remap's border
+        np.copyto(v, np.float32(-10.0), where=~valid)
         return u, v
 
     ud, vd = pixels(Kd)
@@ -327,15 +358,17 @@ def fill_holes(rgb: np.ndarray, covered: np.ndarray) -> np.ndarray:
 def blend(colours: list[np.ndarray], weights: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Weighted mean of per-source colours: ``(rgb (H, W, 3) uint8, covered (H, W) bool)``;
     ``weights`` are 0 where a source does not see the pixel."""
-    W = np.stack(weights)  # (k, H, W)
-    total = W.sum(axis=0)
-    covered = total > 0
+    total = np.zeros(weights[0].shape, np.float32)
     acc = np.zeros(colours[0].shape, np.float32)
     for c, w in zip(colours, weights, strict=True):
-        acc += c.astype(np.float32) * w[..., None]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out = np.where(covered[..., None], acc / total[..., None], 0.0)
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8), covered
+        w = np.asarray(w, np.float32)
+        total += w
+        acc += c * w[..., None]  # uint8 times float32: float32, no copy of the colours
+    covered = total > 0
+    out = np.zeros_like(acc)
+    np.divide(acc, total[..., None], out=out, where=covered[..., None])
+    np.rint(out, out=out)
+    return np.clip(out, 0, 255).astype(np.uint8), covered
 
 
 @dataclass
