@@ -4,6 +4,7 @@ Usage (from the repository root)::
 
     .venv/bin/python benchmarks/array_views.py                        # 640 x 480
     .venv/bin/python benchmarks/array_views.py dataset.width=320 dataset.height=240
+    .venv/bin/python benchmarks/array_views.py --out DIR --table-only    # a finished sweep
 
 Runs, as a user does, the sweep
 
@@ -19,12 +20,13 @@ DIBR until n views or every other view within ``views.tol``).  Everything from t
 for each job; what two jobs share is a cache hit, as in any sweep.
 
 Prints per job the views used, its cost on an empty cache (the compute seconds of its tasks,
-whichever job computed them, without the renders; and the view-dependent part: the views and
-densify stages), the 4 held-out cameras' PSNR and SSIM of the textured
-mesh (``evaluate=heldout``) and of DIBR from the chosen views' depth (``synthesize=dibr``):
-the table of METHODS.md's "Adaptive view selection for array cameras" (n, seconds, PSNR;
-published 4 views 8.1 s 26.40 dB, 7: 26.8 s 26.93 dB, 11: 70.6 s 27.03 dB, 25: 373 s
-26.97 dB).  The sweep's own ``report.html`` holds the same table and its plots.
+whichever job computed them, from the views stage on: the renders and the rig's SfM are the
+same for every job; and the view-dependent part: the views and densify stages), the 4
+held-out cameras' PSNR and SSIM of the textured mesh (``evaluate=heldout``) and of DIBR
+from the chosen views' depth (``synthesize=dibr``): the table of METHODS.md's "Adaptive
+view selection for array cameras" (n, seconds, PSNR; published 4 views 8.1 s 26.40 dB, 7:
+26.8 s 26.93 dB, 11: 70.6 s 27.03 dB, 25: 373 s 26.97 dB).  The sweep's own
+``report.html`` holds the same table and its plots.
 """
 
 from __future__ import annotations
@@ -37,6 +39,9 @@ from pathlib import Path
 from _sweep import run_pipeline, run_pipeline_sweep
 
 VIEW_STAGES = ("views", "densify")
+# what every job shares whatever views it uses: the renders, the images and the calibrated
+# rig's SfM (points triangulated from the given poses, for the depth ranges)
+SHARED_STAGES = ("dataset", "ingest", "sfm")
 
 
 def job_row(job: Path) -> dict:
@@ -44,8 +49,8 @@ def job_row(job: Path) -> dict:
     run = json.loads((job / "run.json").read_text())
     overrides = (job / ".hydra" / "overrides.yaml").read_text()
     # each task's own compute seconds, whichever job computed it (two jobs that choose the
-    # same views share their depth maps): the job's cost on an empty cache, renders excluded
-    tasks = [t for t in run["tasks"] if t.get("stage") != "dataset"]
+    # same views share their depth maps): the job's cost on an empty cache, from the views on
+    tasks = [t for t in run["tasks"] if t.get("stage") not in SHARED_STAGES]
     cost = [float(t.get("compute_seconds") or 0.0) for t in tasks]
     return {
         "choice": "adaptive" if "views.choice=adaptive" in overrides else "fixed",
@@ -64,30 +69,36 @@ def job_row(job: Path) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=None, help="folder of the run folders")
+    ap.add_argument("--table-only", action="store_true",
+                    help="print the table of the finished sweep in --out, run nothing")  # fmt: skip
     ap.add_argument("extra", nargs="*", help="more overrides, e.g. cache.root=/tmp/cache")
     args = ap.parse_args()
     out = Path(args.out or f"/tmp/array_views_{int(time.time())}")
-    # the renders first, so that no job's time holds them
-    later = ["~densify", "~fuse", "~mesh", "~texture", "~evaluate", "~synthesize"]
-    run_pipeline(["+experiment=array", *args.extra, *later, f"hydra.run.dir={out / 'renders'}"])
     sweep = out / "sweep"
-    run_pipeline_sweep(
-        [
-            "+experiment=array",
-            "views=array",
-            "views.n=4,7,11,25",
-            "views.choice=fixed,adaptive",
-            *args.extra,
-            f"hydra.sweep.dir={sweep}",
-        ]
+    if not args.table_only:
+        # the renders and SfM first, so that no job's time holds them
+        later = ["~densify", "~fuse", "~mesh", "~texture", "~evaluate", "~synthesize"]
+        run_pipeline(["+experiment=array", *args.extra, *later, f"hydra.run.dir={out / 'renders'}"])
+        run_pipeline_sweep(
+            [
+                "+experiment=array",
+                "views=array",
+                "views.n=4,7,11,25",
+                "views.choice=fixed,adaptive",
+                *args.extra,
+                f"hydra.sweep.dir={sweep}",
+            ]
+        )
+    jobs = sorted(
+        (d for d in sweep.iterdir() if d.name.isdigit() and (d / "run.json").is_file()),
+        key=lambda d: int(d.name),
     )
-    jobs = sorted((d for d in sweep.iterdir() if d.name.isdigit()), key=lambda d: int(d.name))
     rows = [job_row(j) for j in jobs]
     head = ["choice", "n", "views", "run s", "depth s", "mesh dB", "SSIM", "synth dB", "SSIM",
             "coverage"]  # fmt: skip
-    print("\n+experiment=array views=array, 4 held-out cameras (seconds: the job's tasks'")
-    print("compute seconds without the renders, its cost alone on an empty cache; depth s: the")
-    print("views and densify stages)")
+    print("\n+experiment=array views=array, 4 held-out cameras (run s: the compute seconds of")
+    print("the job's tasks from the views on, its cost alone on an empty cache; depth s: the")
+    print("views and densify stages; the renders and the rig's SfM are shared by every job)")
     print(" | ".join(f"{h:>8}" for h in head))
     for r in rows:
         cells = [
