@@ -35,6 +35,8 @@ pytestmark = pytest.mark.slow
 # The built-in scene as the presets have it (24 views: fewer leave SfM without a model), one
 # view held out; only the view selection is computed, the rest is planned.
 SMALL_INDOOR = ["views.holdout=1"]
+# a short novel path, so that the synthesis's novel_* values have tasks that read them
+NOVEL = ["synthesize.novel_path=[view_000,view_002]", "synthesize.novel_frames=3"]
 # Each option is planned inside a real graph that uses it.
 BASES = {
     "indoor": ["+experiment=indoor", *SMALL_INDOOR, "stereo=sgbm"],
@@ -81,8 +83,8 @@ BASES = {
         "terrain.trials=2",
         "enhance=refocus",
     ],
-    "indoor_dibr": ["+experiment=indoor", *SMALL_INDOOR, "synthesize=dibr"],
-    "indoor_mpi": ["+experiment=indoor", *SMALL_INDOOR, "synthesize=mpi"],
+    "indoor_dibr": ["+experiment=indoor", *SMALL_INDOOR, "synthesize=dibr", *NOVEL],
+    "indoor_mpi": ["+experiment=indoor", *SMALL_INDOOR, "synthesize=mpi", *NOVEL],
     "redwood": ["+experiment=redwood_tsdf"],
     "indoor_tsdf": ["dataset=indoor", "~sfm", "fuse=tsdf"],
     # the camera array: the graph tests/test_array.py runs end to end
@@ -199,6 +201,7 @@ ALTERNATIVES = {
     "enhance.refocus_m": 20.0,
     "synthesize.depth": "ground_truth",
     "synthesize.ssim_window": 9,
+    "synthesize.novel_path": ["view_001", {"view": "view_003", "offset": [0.0, 0.0, 0.05]}],
     "synthesize.without_holdout": "skip",  # the base holds views out: skip changes nothing
     "dataset.heldout_between": [[0.5, 0.5], [3.5, 3.5]],
     "dataset.heldout_outside": [[2.0, 5.0], [5.0, 2.0]],

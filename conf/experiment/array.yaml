@@ -7,10 +7,12 @@
 #   python -m pipeline +experiment=array
 #   python -m pipeline +experiment=array synthesize=mpi                 # multi-plane images
 #   python -m pipeline +experiment=array synthesize.depth=ground_truth  # with perfect depth
+# and a novel camera path no view was taken on (synthesize/novel.gif): along the grid's
+# diagonal, then 15 cm forward of the centre camera.
 defaults:
   - override /dataset: array
   - override /sfm: known_poses
-  - override /views: default
+  - override /views: array
   - override /densify: multibaseline
   - override /fuse: depth
   - override /mesh: poisson
@@ -18,7 +20,18 @@ defaults:
   - override /evaluate: heldout
   - override /synthesize: dibr
 
+sfm:
+  method: spatial  # the rig's poses are known: each camera matched with its 10 nearest
+
 views:
   holdout: [between_0, between_1, outside_0, outside_1]
+  n: 11
+
+synthesize:
+  novel_path:
+    - grid_r0_c0
+    - grid_r4_c4
+    - {view: grid_r2_c2, offset: [0.0, 0.0, 0.15]}
+  novel_frames: 24
 
 experiment: array
