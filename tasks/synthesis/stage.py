@@ -365,7 +365,8 @@ def _novel_frame(method, params, sources: list, model=None, source_images=None) 
                       K=K, cam_from_world=pose)  # fmt: skip
 
 
-FRAME_KEYS = ("depth", "depth_tol")
+# the path's values too: a frame's camera (planner data) is where they put it
+FRAME_KEYS = ("depth", "depth_tol", *NOVEL_KEYS)
 
 
 @task("synthesize.novel_dibr", version=VERSION["novel"], reads=FRAME_KEYS)
