@@ -29,6 +29,7 @@ from tasks.core.artifacts import InputError
 from tasks.core.geometry import backproject_map, camera_center, rotation_angle_deg
 from tasks.core.image import to_gray
 from tasks.core.roi import points_in_box
+from tasks.core.warp import sort_small_axis0
 
 log = logging.getLogger(__name__)
 
@@ -275,10 +276,12 @@ class _Neighbour:
 def pixel_cost(ref: np.ndarray, warped: np.ndarray, gradient_weight: float, trunc: float):
     """(H, W) float32 truncated absolute differences of grey level and gradients; the maximum
     where the warped sample is outside the source image (NaN)."""
-    d = np.abs(warped - ref)
-    np.minimum(d, trunc, out=d)
-    cost = d[..., 0] + np.float32(gradient_weight) * (d[..., 1] + d[..., 2])
-    cost[np.isnan(cost)] = np.float32(trunc * (1.0 + 2.0 * gradient_weight))
+    d = cv2.absdiff(warped, ref)  # NaN stays NaN
+    t = float(trunc)
+    cv2.min(d, (t, t, t, t), dst=d)  # this build's min takes trunc for NaN: the maximum cost
+    g = float(gradient_weight)
+    cost = cv2.transform(d, np.array([[1.0, g, g]], np.float32))  # the channels' weighted sum
+    cv2.patchNaNs(cost, t * (1.0 + 2.0 * g))  # a build whose min keeps NaN: the same
     return cost
 
 
@@ -303,10 +306,15 @@ def inverse_depths(near: float, far: float, px_per_rho_max: float, params) -> np
 def _aggregate(costs: dict[str, list[np.ndarray]], mode: str, w: int) -> np.ndarray:
     """(H, W) window cost of one hypothesis from the neighbours' pixel costs by side."""
     if mode == "best_half":
-        every = np.stack([_box(c, w) for cs in costs.values() for c in cs])
+        flat = [c for cs in costs.values() for c in cs]
+        every = np.empty((len(flat), *flat[0].shape), np.float32)
+        for i, c in enumerate(flat):  # the window costs, written in place
+            cv2.boxFilter(c, -1, (w, w), dst=every[i], normalize=True,
+                          borderType=cv2.BORDER_REFLECT)  # fmt: skip
         k = max(1, (len(every) + 1) // 2)
         if k < len(every):
-            every = np.partition(every, k - 1, axis=0)[:k]
+            sort_small_axis0(every)  # a sorting network: np.partition strides across planes
+            every = every[:k]
         return every.mean(axis=0)
     if mode == "all":
         every = [c for cs in costs.values() for c in cs]

@@ -177,11 +177,12 @@ def agree(z: np.ndarray, z_ref: np.ndarray, depth_tol: float, inv_tol: float = 0
         return np.abs(z - z_ref) <= z_ref * (depth_tol + inv_tol * z_ref)
 
 
-def _sort_small_axis0(z: np.ndarray) -> None:
-    """Sort (k, ...) ``z`` along its first axis in place: for the few sources of a synthesis
-    an odd-even transposition network of elementwise minima and maxima (k rounds of
-    compare-exchanges, each over contiguous planes) is several times faster than
-    ``np.sort(axis=0)``, whose k-element sorts stride across the planes."""
+def sort_small_axis0(z: np.ndarray) -> None:
+    """Sort (k, ...) ``z`` along its first axis in place: for a few planes (the sources of a
+    synthesis, a view's array neighbours) an odd-even transposition network of elementwise
+    minima and maxima (k rounds of compare-exchanges, each over contiguous planes) is several
+    times faster than ``np.sort`` or ``np.partition`` along axis 0, whose k-element sorts
+    stride across the planes."""
     k = len(z)
     if k > 8:
         z.sort(axis=0)
@@ -204,7 +205,7 @@ def merge_depths(warped: np.ndarray, depth_tol: float, inv_tol: float = 0.0) -> 
     if z.ndim != 3:
         raise ValueError(f"{z.shape=} but expected (k, H, W)")
     zs = np.where(np.isnan(z), np.float32(np.inf), z)
-    _sort_small_axis0(zs)  # nearest first, inf last
+    sort_small_axis0(zs)  # nearest first, inf last
     if len(zs) == 1:
         out = zs[0]
     else:
