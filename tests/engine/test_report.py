@@ -791,7 +791,14 @@ def test_sweep_runs_table_shows_cost_and_quality_with_a_tradeoff_plot(tmp_path):
 def open_page(driver, path: Path) -> tuple[list[str], list[dict]]:
     """Load a page; returns (its SEVERE console messages, the state of each <img>)."""
     driver.get_log("browser")  # drop what earlier pages logged
-    driver.get(Path(path).resolve().as_uri())  # returns after the load event: images done
+    url = Path(path).resolve().as_uri()
+    for _ in range(3):  # a loaded machine once left the browser on the page before
+        driver.get(url)  # returns after the load event: images done
+        state = driver.execute_script("return [document.URL, document.readyState];")
+        if state == [url, "complete"]:
+            break
+        time.sleep(1.0)
+    assert state == [url, "complete"], f"the browser did not load {url}: {state}"
     images = driver.execute_script(
         "return Array.from(document.images).map(i => ({src: i.currentSrc || i.src,"
         " complete: i.complete, w: i.naturalWidth, h: i.naturalHeight}));"
