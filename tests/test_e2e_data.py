@@ -63,6 +63,8 @@ def test_temple_known_poses_uses_all_views_and_a_moved_folder_stays_cached(
     cli(*common, f"dataset.path={first}", f"hydra.run.dir={run_dir}")
     m = metrics(run_dir)
     assert m["sfm.registered_views"] == 47 and m["sfm.total_views"] == 47
+    assert m["sfm.mean_reprojection_error_px"] < 1.0
+    assert m["sfm.camera_center_rmse_rel"] < 1e-6  # the given poses, held as given
     pts = _points(run_dir)
     lo, hi = TEMPLE_BOX
     inside = np.all((pts >= lo - 0.01) & (pts <= hi + 0.01), axis=1).mean()

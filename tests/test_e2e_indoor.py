@@ -8,14 +8,22 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import REPO, cli, kill_after, manifest, metrics, statuses
+from tests.conftest import REPO, cli, kill_after, manifest, metrics, shared_cache, statuses
 
 pytestmark = pytest.mark.slow
 
 # These tests are about the engine and SfM; the dense stages have their own end-to-end tests.
 SFM_ONLY = ["+experiment=indoor_dense", "~views", "~densify", "~fuse"]
-# A smaller scene for the engine behaviours (kill, concurrency, clusters, sweeps).
-SMALL = [*SFM_ONLY, "dataset.n_views=12"]
+# A smaller scene for the engine behaviours (kill, concurrency, clusters, sweeps): 12 views
+# at 320x240 (the same field of view), which SfM registers in a fifth of the 24 views' time.
+SMALL = [
+    *SFM_ONLY,
+    "dataset.n_views=12",
+    "dataset.width=320",
+    "dataset.height=240",
+    "dataset.fx=262.5",
+    "dataset.fy=262.5",
+]
 UPSTREAM = ("dataset.", "ingest.", "sfm.extract")
 
 
@@ -27,13 +35,16 @@ def _run(tmp: Path, name: str, *args: str, cache: Path | None = None, **kw):
 
 @pytest.fixture(scope="module")
 def indoor(tmp_path_factory):
+    """The SfM part of the README's job, on the cache the e2e modules share (their SfM of the
+    built-in scene is this one: whichever module comes first computes it)."""
     tmp = tmp_path_factory.mktemp("indoor")
-    run_dir, proc = _run(tmp, "first", *SFM_ONLY)
-    return tmp, run_dir, proc
+    cache = shared_cache(tmp_path_factory)
+    run_dir, proc = _run(tmp, "first", *SFM_ONLY, cache=cache)
+    return tmp, cache, run_dir, proc
 
 
 def test_indoor_run_folder_and_sfm_accuracy(indoor):
-    tmp, run_dir, proc = indoor
+    tmp, _, run_dir, proc = indoor
     man = manifest(run_dir)
     assert {"tasks", "exports", "config"} <= set(man)
     for rel in ("sparse/cameras.txt", "sparse/images.txt", "sparse/points3D.txt", "sparse.ply"):
@@ -49,21 +60,21 @@ def test_indoor_run_folder_and_sfm_accuracy(indoor):
     st = statuses(man)
     assert sum(n.startswith("sfm.extract[") for n in st) == 24
     assert sum(n.startswith("ingest.image[") for n in st) == 24
-    assert "computing sfm.map-" in proc.stdout and "Traceback" not in proc.stdout
+    assert "Traceback" not in proc.stdout
 
 
 def test_rerun_is_all_cached(indoor):
-    tmp, first, _ = indoor
-    run_dir, proc = _run(tmp, "again", *SFM_ONLY)
+    tmp, cache, first, _ = indoor
+    run_dir, proc = _run(tmp, "again", *SFM_ONLY, cache=cache)
     st = statuses(manifest(run_dir))
     assert set(st.values()) == {"cached"}, {k: v for k, v in st.items() if v != "cached"}
     assert metrics(run_dir) == metrics(first)
     assert "cache hit sfm.map-" in proc.stdout
 
 
-def test_matching_option_reruns_matching_and_what_follows_only(indoor):
-    tmp, _, _ = indoor
-    run_dir, _ = _run(tmp, "ratio", *SFM_ONLY, "sfm.max_ratio=0.75")
+def test_matching_option_reruns_matching_and_what_follows_only(small_clean):
+    tmp = small_clean.parent  # its cache: tmp / "cache"
+    run_dir, _ = _run(tmp, "ratio", *SMALL, "sfm.max_ratio=0.75")
     st = statuses(manifest(run_dir))
     assert st["sfm.match"] == "computed" and st["sfm.map"] == "computed"
     assert st["sfm.metrics"] == "computed"
@@ -72,12 +83,9 @@ def test_matching_option_reruns_matching_and_what_follows_only(indoor):
 
 
 def test_dry_run_names_the_changed_value(indoor):
-    tmp, _, _ = indoor
-    run_dir, proc = _run(tmp, "dry", *SFM_ONLY, "sfm.max_ratio=0.7", "dry_run=true")
-    assert (
-        "config max_ratio: 0.8 -> 0.7" in proc.stdout
-        or "config max_ratio: 0.75 -> 0.7" in proc.stdout
-    )
+    tmp, cache, _, _ = indoor
+    run_dir, proc = _run(tmp, "dry", *SFM_ONLY, "sfm.max_ratio=0.7", "dry_run=true", cache=cache)
+    assert "config max_ratio: 0.8 -> 0.7" in proc.stdout, proc.stdout[-3000:]
     assert "cached" in proc.stdout and not (run_dir / "run.json").exists()
 
 

@@ -132,6 +132,17 @@ def _source_from_render(render) -> Source:
     )
 
 
+def _sources(params, sources: list, model=None, source_images=None) -> list[Source]:
+    """The task's inputs as :class:`Source` s: ``sources`` are RenderedViews
+    (``depth=ground_truth``), or DepthMaps of ``source_images``' views in ``model``'s frame."""
+    if params["depth"] == "ground_truth":
+        return [_source_from_render(r) for r in sources]
+    return [
+        _source_from_densify(dm.name, im, dm, model)
+        for im, dm in zip(source_images, sources, strict=True)
+    ]
+
+
 def render(method: str, params, sources: list[Source], K, pose, width: int, height: int):
     """``(Synthesised, seconds)``: camera (K (3, 3), ``cam_from_world`` pose (3, 4)) of
     ``width`` x ``height`` pixels rendered from ``sources`` by DIBR or MPI."""
@@ -171,7 +182,7 @@ def synthesise_view(method: str, params, target, sources: list[Source], K, pose)
     )
 
 
-def _view_from_densify(method, params, image, model, source_images, depth_maps) -> SynthView:
+def _view_from_densify(method, params, image, model, sources: list[Source]) -> SynthView:
     name = image.name
     names = list(model.names)
     if (
@@ -186,26 +197,22 @@ def _view_from_densify(method, params, image, model, source_images, depth_maps) 
     K = np.asarray(model.K[i], np.float64)
     dist = np.asarray(model.dist)[i] if len(model.dist) else None
     photo = undistort_rgb(np.asarray(image.rgb), K, dist)
-    sources = [
-        _source_from_densify(dm.name, im, dm, model)
-        for im, dm in zip(source_images, depth_maps, strict=True)
-    ]
     return synthesise_view(method, params, (name, photo), sources, K,
                            np.asarray(model.cam_from_world[i], np.float64))  # fmt: skip
 
 
-def _view_from_renders(method, params, target, sources) -> SynthView:
-    srcs = [_source_from_render(r) for r in sources]
-    return synthesise_view(method, params, (target.name, np.asarray(target.rgb)), srcs,
+def _view_from_renders(method, params, target, sources: list[Source]) -> SynthView:
+    return synthesise_view(method, params, (target.name, np.asarray(target.rgb)), sources,
                            np.asarray(target.K, np.float64),
                            np.asarray(target.cam_from_world, np.float64))  # fmt: skip
 
 
 def _synthesise(method, params, target, sources: list, model=None, source_images=None):
-    if params["depth"] == "ground_truth":  # target and sources: RenderedViews
-        return _view_from_renders(method, params, target, sources)
-    # target: ImageArtifact; sources: DepthMaps of source_images' views in the model's frame
-    return _view_from_densify(method, params, target, model, source_images, sources)
+    srcs = _sources(params, sources, model, source_images)
+    if params["depth"] == "ground_truth":  # target: a RenderedView
+        return _view_from_renders(method, params, target, srcs)
+    # target: an ImageArtifact, placed by the model
+    return _view_from_densify(method, params, target, model, srcs)
 
 
 @task("synthesize.dibr", version=VERSION["dibr"], reads=VIEW_KEYS)
@@ -346,13 +353,7 @@ def path_cameras(keypoints: list, n_frames: int) -> list[tuple[np.ndarray, np.nd
 
 
 def _novel_frame(method, params, sources: list, model=None, source_images=None) -> NovelFrame:
-    if params["depth"] == "ground_truth":  # sources: RenderedViews
-        srcs = [_source_from_render(r) for r in sources]
-    else:
-        srcs = [
-            _source_from_densify(dm.name, im, dm, model)
-            for im, dm in zip(source_images, sources, strict=True)
-        ]
+    srcs = _sources(params, sources, model, source_images)
     K = np.asarray(params["K"], np.float64)
     pose = np.asarray(params["cam_from_world"], np.float64)
     out, seconds = render(method, params, srcs, K, pose, int(params["width"]),

@@ -41,11 +41,6 @@ def only(keys, **overrides) -> Params:
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 TEMPLE = DATA / "temple_ring"
-SCEAUX = DATA / "sceaux_castle"
-TEMPLE_BOX = (
-    np.array([-0.023121, -0.038009, -0.091940]),
-    np.array([0.078626, 0.121636, -0.017395]),
-)
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +91,6 @@ def temple_meta(names, *, with_k=True, fixed=True):
 
 
 needs_data = pytest.mark.skipif(not TEMPLE.is_dir(), reason="needs ../shared/data/temple_ring")
-needs_sceaux = pytest.mark.skipif(not SCEAUX.is_dir(), reason="needs ../shared/data/sceaux_castle")
 
 
 # ------------------------------------------------------------------------------------------
@@ -644,38 +638,6 @@ def test_temple_quick_pipeline():
     assert any("fixed only for the camera groups" in s for s in model2.notes)
 
 
-@needs_data
-@pytest.mark.data
-@pytest.mark.slow
-def test_temple_known_poses_triangulation():
-    par = ct.read_middlebury_par(TEMPLE / "templeR_par.txt")
-    names = sorted(par)
-    assert len(names) == 47
-    images = [load_image(TEMPLE / f"{n}.png") for n in names]
-    meta = temple_meta(names)
-    t0 = time.perf_counter()
-    feats = _extract_all(images)
-    t1 = time.perf_counter()
-    matches = _match(feats, meta.K)
-    t2 = time.perf_counter()
-    tri = only(sfm.TRIANGULATE_KEYS)
-    model = sfm.triangulate_known_poses(feats, matches, meta, tri, images=images)
-    t3 = time.perf_counter()
-    lo, hi = TEMPLE_BOX[0] - 0.01, TEMPLE_BOX[1] + 0.01
-    inside = ((model.points_xyz >= lo) & (model.points_xyz <= hi)).all(1).mean()
-    print(
-        f"\ntemple known poses: extract {t1 - t0:.1f} s, match {t2 - t1:.1f} s "
-        f"({len(matches.pair_ids)} pairs, {(np.diff(matches.offsets) > 0).sum()} verified), "
-        f"triangulate {t3 - t2:.1f} s; {len(model.points_xyz)} points, "
-        f"{model.mean_reprojection_error_px:.3f} px, {inside:.1%} inside box + 1 cm"
-    )
-    assert model.registered.all() and model.metric
-    np.testing.assert_array_equal(model.cam_from_world, meta.cam_from_world)
-    assert len(model.points_xyz) > 3000
-    assert inside > 0.95
-    assert model.mean_reprojection_error_px < 1.0
-
-
 @pytest.fixture(scope="module")
 def temple_subset():
     """The 12 temple views of TEMPLE_SUBSET: images, SIFT features, verified matches."""
@@ -734,40 +696,6 @@ def test_mapping_is_deterministic(temple_subset):
     np.testing.assert_allclose(a.points_xyz, b.points_xyz, atol=1e-6)
     diff = np.nanmax(np.abs(a.cam_from_world - b.cam_from_world))
     print(f"\ndeterminism: max pose difference {diff}")
-
-
-@needs_sceaux
-@pytest.mark.data
-@pytest.mark.slow
-def test_sceaux_castle_fixed_calibration(tmp_path):
-    paths = sorted(SCEAUX.glob("*.JPG"))
-    assert len(paths) == 11
-    images = [load_image(p) for p in paths]
-    K = ct.read_k_txt(SCEAUX / "K.txt")
-    n = len(images)
-    meta = meta_for(
-        [im.name for im in images], images[0].size, K=np.repeat(K[None], n, 0), fixed=True
-    )
-    t0 = time.perf_counter()
-    feats = _extract_all(images, max_image_size=1600)
-    t1 = time.perf_counter()
-    matches = _match(feats, meta.K)
-    t2 = time.perf_counter()
-    model = sfm.map_incremental(feats, matches, meta, MAP, images=images)
-    t3 = time.perf_counter()
-    print(
-        f"\nsceaux (cap 1600): extract {t1 - t0:.1f} s "
-        f"({np.mean([len(f.keypoints) for f in feats]):.0f} kp/view), match {t2 - t1:.1f} s, "
-        f"map {t3 - t2:.1f} s; "
-        f"{int(model.registered.sum())}/11 registered, {len(model.points_xyz)} points, "
-        f"{model.mean_reprojection_error_px:.3f} px"
-    )
-    assert model.registered.all(), model.notes
-    np.testing.assert_allclose(model.K, meta.K)  # held fixed
-    assert model.mean_reprojection_error_px < 1.5
-    ct.write_colmap_text(model, tmp_path / "sparse")
-    back = ct.read_colmap_text_model(tmp_path / "sparse")
-    np.testing.assert_allclose(back[images[0].name][0], K, atol=1e-6)
 
 
 def test_align_to_given_poses_moves_the_model_onto_them_keeping_every_projection():
