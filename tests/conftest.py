@@ -28,6 +28,31 @@ def shared_cache(tmp_path_factory) -> Path:
     return base / "dense_cache"
 
 
+# The modules that take minutes, longest first (seconds on 2 cores, alone: temple 700, marker
+# 475, report 300, ...).  They are collected first, so that pytest-xdist (--dist loadfile)
+# starts them first and the short modules fill the gaps; collected in file order, the longest
+# came last and one process ran them alone while the other had nothing left.
+LONG_MODULES = (
+    "tests/test_e2e_temple.py",
+    "tests/test_e2e_marker.py",
+    "tests/engine/test_report.py",
+    "tests/test_e2e_indoor.py",
+    "tests/test_e2e_data.py",
+    "tests/test_e2e_array.py",
+    "tests/test_e2e_full.py",
+    "tests/test_config_keys.py",
+    "tests/tasks/test_densify_planesweep.py",
+    "tests/engine/test_faults.py",
+    "tests/tasks/test_depth_camera.py",
+    "tests/test_e2e_outdoor.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {m: i for i, m in enumerate(LONG_MODULES)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))
+
+
 def in_threads(fn, n: int) -> list:
     """``[fn(0), ..., fn(n - 1)]``, run at the same time in ``n`` threads; re-raises the first
     exception any of them raised."""

@@ -14,7 +14,7 @@ import pytest
 
 from tests.conftest import cli, manifest, metrics, object_errors, shared_cache
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.full]
 
 OBJECTS = ("box", "cylinder", "sphere")
 

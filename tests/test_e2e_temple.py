@@ -21,7 +21,7 @@ import pytest
 from tests.conftest import cli, manifest, metrics, needs_data, shared_cache
 from tests.tasks.test_fuse import TEMPLE_BOX, _temple_cloud
 
-pytestmark = [pytest.mark.slow, needs_data("temple_ring")]
+pytestmark = [pytest.mark.slow, pytest.mark.full, needs_data("temple_ring")]
 
 CHAIN = ["+experiment=temple"]  # conf/experiment/temple.yaml
 

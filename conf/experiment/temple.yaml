@@ -23,3 +23,6 @@ dataset:
 views:
   roi: dataset
   holdout: 5
+# SfM matches all 1081 pairs.  sfm.method=spatial (each view with its 10 nearest given cameras,
+# 253 pairs) matched 4x faster and registered all 47 views, held out 23.52 dB (all pairs:
+# 23.59), but the measured temple came out 4.6 % too tall (all pairs: 2.0 %)

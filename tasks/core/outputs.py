@@ -42,8 +42,11 @@ class DatasetOutput:
     # True when the scene's geometry is known (ground-truth mesh and per-view depth): the
     # built-in synthetic scenes.  Stages that can score themselves against it do so.
     ground_truth: bool = False
-    # RenderedView by view: ground-truth depth, depth-camera frame, stereo partner
+    # RenderedView by view: ground-truth depth, depth-camera frame (``rgb_right`` empty)
     renders: dict[str, Node] = field(default_factory=dict)
+    # ImageArtifact by view: the render's rectified stereo partner (baseline
+    # ``RenderedView.stereo_baseline_m``); planned only when the run configures ``stereo``
+    stereo_partners: dict[str, Node] = field(default_factory=dict)
     depth_frames: dict[str, Node] = field(default_factory=dict)  # DepthFrame (rgbd folders)
     stereo_pairs: dict[str, Node] = field(default_factory=dict)  # StereoPair by pair name
     # The file name the known intrinsics (DatasetMeta.K) come from ("K.txt", "cameras.txt"),

@@ -70,12 +70,18 @@ import numpy as np
 
 from pipeline.artifacts import empty as _empty
 from pipeline.taskdef import defaults, schema, task
-from tasks.core.artifacts import DatasetMeta, InputError, RenderedView
+from tasks.core.artifacts import DatasetMeta, ImageArtifact, InputError, RenderedView
 from tasks.core.geometry import compose, intrinsics, look_at
 from tasks.core.outputs import DatasetOutput, ViewInput
 from tasks.datasets import indoor
 from tasks.datasets.indoor import SceneModel, build_indoor_scene, export_ground_truth
-from tasks.datasets.render import RENDER_KEYS, check_render_params, render_view, scale_k
+from tasks.datasets.render import (
+    RENDER_KEYS,
+    check_render_params,
+    render_partner,
+    render_view,
+    scale_k,
+)
 
 log = logging.getLogger(__name__)
 
@@ -335,9 +341,12 @@ def rig_scene(scene: SceneModel, rig: ArrayRig) -> SceneModel:
     )
 
 
-def render_rig_view(scene: SceneModel, rig: ArrayRig, index: int, params) -> RenderedView:
-    """Render view ``index`` of the rig (``params``: the :data:`RENDER_KEYS`)."""
-    return render_view(rig_scene(scene, rig), index, params)
+def render_rig_view(
+    scene: SceneModel, rig: ArrayRig, index: int, params, partner: bool = True
+) -> RenderedView:
+    """Render view ``index`` of the rig (``params``: the :data:`RENDER_KEYS`; ``partner``: as
+    :func:`tasks.datasets.render.render_view`)."""
+    return render_view(rig_scene(scene, rig), index, params, partner=partner)
 
 
 def scene_params(params) -> dict:
@@ -365,7 +374,8 @@ def resolve_params(overrides: dict | None = None) -> dict:
 # Stage wiring
 # ------------------------------------------------------------------------------------------
 
-VERSION = {"rig": "1", "render": "1"}
+# render 2: the stereo partner is a task of its own (dataset.render_right), planned for stereo
+VERSION = {"rig": "1", "render": "2", "render_right": "1"}
 
 # ``dataset=array``: every key of DEFAULT_PARAMS (see its comments) is a config value.
 ArrayDatasetConfig = schema("ArrayDatasetConfig", "tasks.datasets.array:plan_array", DEFAULT_PARAMS)
@@ -387,7 +397,15 @@ def _rig_task(params, scene: SceneModel) -> ArrayRig:
 
 @task("dataset.render", version=VERSION["render"], reads=RENDER_KEYS)
 def _render_task(params, scene: SceneModel, rig: ArrayRig) -> RenderedView:
-    return render_rig_view(scene, rig, params["index"], params)
+    return render_rig_view(scene, rig, params["index"], params, partner=False)
+
+
+@task("dataset.render_right", version=VERSION["render_right"], reads=RENDER_KEYS)
+def _render_right_task(params, scene: SceneModel, rig: ArrayRig) -> ImageArtifact:
+    """The rectified stereo partner of camera ``index`` (``stereo`` on the array scene)."""
+    rs = rig_scene(scene, rig)
+    rgb = render_partner(rs, params["index"], params)
+    return ImageArtifact(name=str(rs.names[params["index"]]), source="render", ok=True, rgb=rgb)
 
 
 def export_rig(rig: ArrayRig, run_dir: Path) -> dict:
@@ -440,4 +458,9 @@ def plan_array(cfg: dict, g) -> DatasetOutput:
         },
     )
     views = {name: ViewInput(name=name, render=renders[name]) for name in names}
-    return DatasetOutput(meta=rig, views=views, ground_truth=True, renders=renders)
+    partners = indoor.plan_stereo_partners(
+        g, _render_right_task, names, {"scene": scene, "rig": rig}
+    )
+    return DatasetOutput(
+        meta=rig, views=views, ground_truth=True, renders=renders, stereo_partners=partners
+    )

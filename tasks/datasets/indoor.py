@@ -6,8 +6,10 @@ Writes: a :class:`SceneModel` (the dataset metadata with ground truth, plus ever
 to render) from :func:`build_indoor_scene` (task ``dataset.scene``, reads
 :data:`BUILD_KEYS`), and one :class:`RenderedView` per view (task ``dataset.render[<view>]``,
 reads :data:`~tasks.datasets.render.RENDER_KEYS`) from
-:func:`tasks.datasets.render.render_view`: left/colour image, its rectified stereo partner,
-ground-truth z-depth and object ids, and a simulated 320x240 depth-camera frame.
+:func:`tasks.datasets.render.render_view`: colour image, ground-truth z-depth and object ids,
+and a simulated 320x240 depth-camera frame.  When the run configures ``stereo``, also the
+views' rectified stereo partners (``dataset.render_right[<view>]``, an ImageArtifact each, the
+output's ``stereo_partners``); other runs do not render them (as costly as the views).
 :func:`scene_mesh_ply_bytes`, :func:`write_gt_mesh_ply` and :func:`gt_objects_json` give the
 ground truth for export.  The planner's :class:`~tasks.core.outputs.DatasetOutput` has
 ``ground_truth=True``.
@@ -90,11 +92,17 @@ import numpy as np
 from pipeline.artifacts import Artifact
 from pipeline.artifacts import empty as _empty
 from pipeline.taskdef import defaults, schema, task
-from tasks.core.artifacts import DatasetMeta, RenderedView
+from tasks.core.artifacts import DatasetMeta, ImageArtifact, RenderedView
 from tasks.core.geometry import intrinsics, look_at
 from tasks.core.marker import charuco_board
 from tasks.core.outputs import DatasetOutput, ViewInput
-from tasks.datasets.render import RENDER_KEYS, check_render_params, render_view, scale_k
+from tasks.datasets.render import (
+    RENDER_KEYS,
+    check_render_params,
+    render_partner,
+    render_view,
+    scale_k,
+)
 
 log = logging.getLogger(__name__)
 
@@ -1014,7 +1022,8 @@ def gt_objects_json(scene: SceneModel) -> dict:
 # Stage wiring: config schema and planner (declarative; the engine runs the tasks)
 # ------------------------------------------------------------------------------------------
 
-VERSION = {"build": "1", "render": "1", "marker": "1"}
+# render 2: the stereo partner is a task of its own (dataset.render_right), planned for stereo
+VERSION = {"build": "1", "render": "2", "render_right": "1", "marker": "1"}
 
 
 # ``dataset=indoor``: every key of DEFAULT_PARAMS (see its comments) is a config value.
@@ -1084,7 +1093,32 @@ def export_marker(marker: TableMarker, run_dir: Path) -> dict:
 
 @task("dataset.render", version=VERSION["render"], reads=RENDER_KEYS)
 def _render_task(params, scene: SceneModel) -> RenderedView:
-    return render_view(scene, params["index"], params)
+    return render_view(scene, params["index"], params, partner=False)
+
+
+@task("dataset.render_right", version=VERSION["render_right"], reads=RENDER_KEYS)
+def _render_right_task(params, scene: SceneModel) -> ImageArtifact:
+    """The rectified stereo partner of view ``index`` (``stereo`` on the built-in scene)."""
+    rgb = render_partner(scene, params["index"], params)
+    return ImageArtifact(name=str(scene.names[params["index"]]), source="render", ok=True, rgb=rgb)
+
+
+def plan_stereo_partners(g, fn, names: list, inputs: dict) -> dict:
+    """``{view: Node}`` of ``fn`` (a render-right task) per view, when the run configures
+    ``stereo`` (the only stage that reads them); empty otherwise."""
+    if not g.configured("stereo"):
+        return {}
+    return g.map(
+        fn,
+        {
+            name: {
+                "params": {"index": i},
+                "inputs": inputs,
+                "describes": f"stereo partner of {name}",
+            }
+            for i, name in enumerate(names)
+        },
+    )
 
 
 def export_ground_truth(scene: SceneModel, run_dir: Path) -> dict:
@@ -1123,4 +1157,7 @@ def plan_indoor(cfg: dict, g) -> DatasetOutput:
         },
     )
     views = {name: ViewInput(name=name, render=renders[name]) for name in names}
-    return DatasetOutput(meta=scene, views=views, ground_truth=True, renders=renders)
+    partners = plan_stereo_partners(g, _render_right_task, names, {"scene": scene})
+    return DatasetOutput(
+        meta=scene, views=views, ground_truth=True, renders=renders, stereo_partners=partners
+    )

@@ -314,8 +314,31 @@ def _renderer(scene: SceneModel) -> _Renderer:
         return r
 
 
-def render_view(scene: SceneModel, index: int, params: dict) -> RenderedView:
-    """Render view ``index`` of ``scene``.
+def _partner_pose(scene: SceneModel, index: int) -> np.ndarray:
+    """(3, 4) ``cam_from_world`` of view ``index``'s rectified stereo partner: the same
+    rotation, ``stereo_baseline_m`` to the right along the camera's x axis."""
+    pose = np.asarray(scene.cam_from_world[index], np.float64).copy()
+    pose[0, 3] -= float(scene.stereo_baseline_m)
+    return pose
+
+
+def render_partner(scene: SceneModel, index: int, params: dict) -> np.ndarray:
+    """(H, W, 3) uint8 sRGB: view ``index``'s rectified stereo partner (what
+    :func:`render_view` puts in ``rgb_right``; the same pixels).  ``params``: the
+    :data:`RENDER_KEYS`."""
+    p = check_render_params(params)
+    index = int(index)
+    r = _renderer(scene)
+    K = np.asarray(scene.K[index], np.float64)
+    W, H = int(scene.width[index]), int(scene.height[index])
+    ss, sh, lb = p["supersample"], bool(p["shadows"]), float(p["lod_bias"])
+    return r.render_rgb(K, _partner_pose(scene, index), W, H, ss, sh, lb)
+
+
+def render_view(scene: SceneModel, index: int, params: dict, partner: bool = True) -> RenderedView:
+    """Render view ``index`` of ``scene``; ``partner=False`` leaves ``rgb_right`` empty
+    ((0, 0, 3): the stereo partner costs as much as the view, and only ``stereo`` uses it;
+    :func:`render_partner` renders it alone).
 
     ``params``: a mapping with the :data:`RENDER_KEYS` (other keys are ignored: the cameras
     come from ``scene``), e.g. ``tasks.datasets.indoor.resolve_params({})``; nothing is filled
@@ -335,8 +358,7 @@ def render_view(scene: SceneModel, index: int, params: dict) -> RenderedView:
     pose = np.asarray(scene.cam_from_world[index], np.float64)
     W, H = int(scene.width[index]), int(scene.height[index])
     b = float(scene.stereo_baseline_m)
-    pose_right = pose.copy()
-    pose_right[0, 3] -= b
+    pose_right = _partner_pose(scene, index)
 
     # ground truth at the pixel centres
     _, t, prim, _, _ = r.cast(K, pose, W, H)
@@ -347,7 +369,9 @@ def render_view(scene: SceneModel, index: int, params: dict) -> RenderedView:
 
     ss, sh, lb = p["supersample"], bool(p["shadows"]), float(p["lod_bias"])
     rgb = r.render_rgb(K, pose, W, H, ss, sh, lb)
-    rgb_right = r.render_rgb(K, pose_right, W, H, ss, sh, lb)
+    rgb_right = (
+        r.render_rgb(K, pose_right, W, H, ss, sh, lb) if partner else np.zeros((0, 0, 3), np.uint8)
+    )
 
     dcam = _depth_camera(r, scene, pose, p, np.random.default_rng([int(scene.seed), 1, index]))
     return RenderedView(

@@ -6,7 +6,8 @@ u - d in the right one, d >= 0), the left camera's K and the baseline in metres.
 pipeline (:func:`plan_sgbm`) the pairs are ``dataset=stereo``'s
 :class:`~tasks.core.artifacts.StereoPair` artifacts (a folder of pairs; depth only where
 the focal length and baseline are known, else the disparity alone) or the built-in indoor
-scene's renders (``RenderedView.rgb`` / ``rgb_right``, ``stereo_baseline_m``).  Writes: one
+scene's renders (``RenderedView.rgb``, ``stereo_baseline_m``) with their rectified partners
+(the dataset's ``stereo_partners``, planned when a run configures stereo).  Writes: one
 :class:`StereoDepth` per pair (left-view disparity in pixels, z-depth in metres, a confidence
 map), ``stereo.metrics`` comparing them with the ground-truth disparity
 (``stereo.<pair>.bad1`` ...) and, for the built-in scene, ``stereo.cloud_metrics``: the
@@ -757,7 +758,8 @@ def colorize_disparity(disp: np.ndarray, d_max: float | None = None) -> np.ndarr
 # Stage wiring: config schemas and planners (declarative; the engine runs the tasks)
 # ------------------------------------------------------------------------------------------
 
-VERSION = {"sgbm": "1", "metrics": "1", "pair_metrics": "1", "cloud_metrics": "1"}
+# sgbm 2: the right image comes from the dataset's stereo_partners
+VERSION = {"sgbm": "2", "metrics": "1", "pair_metrics": "1", "cloud_metrics": "1"}
 N_EXPORTED = 4  # disparity pictures written under stereo/ (the first views)
 
 SgbmStereoConfig = schema("SgbmStereoConfig", "tasks.dense.stereo:plan_sgbm", DEFAULT_PARAMS)
@@ -799,15 +801,16 @@ def scene_depth_range(depth_z_m: np.ndarray) -> list | None:
 
 
 @task("stereo.sgbm", version=VERSION["sgbm"], reads=_SGBM_READS)
-def _stereo_task(params, view) -> StereoDepth:
-    """A rendered view of the built-in scene (``rgb`` / ``rgb_right``, true pose)."""
+def _stereo_task(params, view, right) -> StereoDepth:
+    """A rendered view of the built-in scene (``view.rgb``, true pose) and its stereo partner
+    (``right``: an ImageArtifact, the dataset's ``stereo_partners``)."""
     p = dict(params)
     if p["depth_range_m"] is None and not p["num_disparities"]:
         # the built-in scene: the rig's working range is the scene's depth range
         p["depth_range_m"] = scene_depth_range(view.depth_z_m)
     return stereo_depth(
         view.rgb,
-        view.rgb_right,
+        right.rgb,
         view.K,
         view.stereo_baseline_m,
         p,
@@ -976,7 +979,7 @@ def plan_sgbm(cfg: dict, g) -> StereoOutput:
     """One SGBM task per stereo pair of the dataset, then metrics against ground truth.
 
     The pairs: ``dataset=stereo``'s ``stereo_pairs`` (:class:`tasks.core.artifacts.StereoPair`)
-    or the built-in scene's ``renders`` (``rgb`` / ``rgb_right``).  ``depths`` are
+    or the built-in scene's ``renders`` with their ``stereo_partners``.  ``depths`` are
     :class:`StereoDepth` (metres, left camera; for the built-in scene posed by the true
     cameras); ``cloud_metrics`` where the dataset has ground truth and ``ingest`` is configured.
     """
@@ -984,7 +987,7 @@ def plan_sgbm(cfg: dict, g) -> StereoOutput:
     ds = g.stage("dataset")
     if ds.stereo_pairs:  # dataset=stereo
         pairs, fn, metrics_fn, what = ds.stereo_pairs, _pair_task, _pair_metrics_task, "pair"
-    elif ds.renders:  # the built-in scene: each render has its stereo partner
+    elif ds.renders and ds.stereo_partners:  # the built-in scenes: a partner per render
         pairs, fn, metrics_fn, what = ds.renders, _stereo_task, _metrics_task, "view"
     else:
         raise InputError(
@@ -994,7 +997,11 @@ def plan_sgbm(cfg: dict, g) -> StereoOutput:
     depths = g.map(
         fn,
         {
-            name: {"inputs": {what: node}, "describes": f"stereo pair {name}"}
+            name: {
+                "inputs": {what: node}
+                | ({"right": ds.stereo_partners[name]} if what == "view" else {}),
+                "describes": f"stereo pair {name}",
+            }
             for name, node in pairs.items()
         },
         exports=export_disparity,

@@ -151,6 +151,18 @@ def _stereo_error(view, K, baseline, z_right):
     return float(np.abs(warped - left)[ok].mean()), int(ok.sum())
 
 
+def test_the_partner_alone_is_the_views_partner_and_a_view_without_it_is_the_same_view(
+    scene, view0
+):
+    from tasks.datasets.render import render_partner
+
+    np.testing.assert_array_equal(render_partner(scene, 0, PARAMS), view0.rgb_right)
+    alone = S.render_view(scene, 0, PARAMS, partner=False)
+    assert alone.rgb_right.shape == (0, 0, 3)
+    np.testing.assert_array_equal(alone.rgb, view0.rgb)
+    np.testing.assert_array_equal(alone.cam_from_world_right, view0.cam_from_world_right)
+
+
 def test_stereo_partner_is_rectified_with_the_baseline(scene, view0, raycaster):
     K, pose = scene.K[0], scene.cam_from_world[0]
     pr = view0.cam_from_world_right
@@ -336,7 +348,31 @@ def test_plan_declares_one_scene_and_one_render_per_view():
     node = small.renders["view_001"]
     rendered = node.fn(Params(node.params, node.label), scene=built)
     np.testing.assert_array_equal(rendered.rgb, S.render_view(built, 1, PARAMS).rgb)
+    assert rendered.rgb_right.size == 0  # the partner is stereo's task, below
     np.testing.assert_array_equal(built.textures, S.build_indoor_scene(SMALL).textures)
+    # without stereo no partner is planned; with it, one per view, beside the same renders
+    assert not out.stereo_partners and not any("render_right" in lb for lb in g.labels)
+    cfg = {"dataset": {"impl": "tasks.datasets.indoor:plan_indoor", **PARAMS, "n_views": 3}}
+    with_stereo = GraphBuilder(config={**cfg, "stereo": {"impl": "x:y"}}).stage("dataset")
+    assert [n.label for n in with_stereo.stereo_partners.values()] == [
+        f"dataset.render_right[view_00{i}]" for i in range(3)
+    ]
+    assert [n.key for n in with_stereo.renders.values()] == [n.key for n in out.renders.values()]
+    right = small.renders["view_001"]  # the partner task of the small scene, run
+    g_small = GraphBuilder(
+        config={
+            "dataset": {
+                "impl": "tasks.datasets.indoor:plan_indoor",
+                **PARAMS,
+                **{k: SMALL[k] for k in S.BUILD_KEYS},
+            },
+            "stereo": {"impl": "x:y"},
+        }
+    )
+    node = g_small.stage("dataset").stereo_partners["view_001"]
+    assert node.inputs["scene"].key == small.meta.key and right.key != node.key
+    partner = node.fn(Params(node.params, node.label), scene=built)
+    np.testing.assert_array_equal(partner.rgb, S.render_view(built, 1, PARAMS).rgb_right)
     _, seed = plan(n_views=3, seed=5)
     assert (
         seed.meta.key != out.meta.key

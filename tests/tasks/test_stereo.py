@@ -158,13 +158,19 @@ _fake_scene = stand_in("test.scene")
 _fake_render = stand_in("test.render")
 
 
+_fake_right = stand_in("test.render_right")
+
+
 def plan_fake_scene(cfg: dict, g):
     from tasks.core.outputs import DatasetOutput, ViewInput
 
     scene = g.task(_fake_scene)
     renders = g.map(_fake_render, {f"view_{i:03d}": {"inputs": {"scene": scene}} for i in (0, 1)})
+    partners = g.map(_fake_right, {n: {"inputs": {"scene": scene}} for n in renders})
     views = {n: ViewInput(name=n, render=r) for n, r in renders.items()}
-    return DatasetOutput(meta=scene, views=views, ground_truth=True, renders=renders)
+    return DatasetOutput(
+        meta=scene, views=views, ground_truth=True, renders=renders, stereo_partners=partners
+    )
 
 
 def plan_fake_ingest(cfg: dict, g):
@@ -202,6 +208,9 @@ def test_evaluation_keys_do_not_touch_the_matching_tasks():
     out = _graph("plan_fake_scene", tau_m=0.01).stage("stereo")
     assert list(out.depths) == ["view_000", "view_001"]
     assert out.depths["view_000"].label == "stereo.sgbm[view_000]"
+    inputs = out.depths["view_000"].inputs
+    assert inputs["view"].label == "test.render[view_000]"
+    assert inputs["right"].label == "test.render_right[view_000]"
     eval_keys = {"tau_m", "eval_spacing_m", "eval_stride", "eval_min_confidence"}
     sgbm = out.depths["view_000"].params
     assert not eval_keys & set(sgbm) and set(sgbm) == set(S.DEFAULT_PARAMS) - eval_keys
@@ -237,6 +246,7 @@ def test_pipeline_on_the_indoor_scene(tmp_path):
     man = run(config, tmp_path / "run")
     labels = {t["name"]: t["status"] for t in man["tasks"]}
     assert {"stereo.sgbm[view_000]", "stereo.sgbm[view_001]", "stereo.metrics"} <= set(labels)
+    assert {"dataset.render_right[view_000]", "dataset.render_right[view_001]"} <= set(labels)
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     for key in ("stereo.view_000.bad1", "stereo.view_001.coverage", "stereo.bad1"):
         assert key in m, sorted(m)
