@@ -28,22 +28,25 @@ def shared_cache(tmp_path_factory) -> Path:
     return base / "dense_cache"
 
 
-# The modules that take minutes, longest first (seconds on 2 cores, alone: temple 700, marker
-# 475, report 300, ...).  They are collected first, so that pytest-xdist (--dist loadfile)
-# starts them first and the short modules fill the gaps; collected in file order, the longest
-# came last and one process ran them alone while the other had nothing left.
+# The modules that take minutes, in the order they start (seconds on 2 cores: the temple
+# chain 400, the marker scene 440, the report's real runs 490, ...).  Collected first, so that
+# pytest-xdist (--dist loadfile) starts them first and the short modules fill the gaps;
+# collected in file order (xdist's own order: most tests first) the longest came last and one
+# process ran them alone.  The modules that wait for the shared cache's SfM of the built-in
+# scene (which the report's runs compute first) come after the ones that do not need it.
 LONG_MODULES = (
-    "tests/test_e2e_temple.py",
-    "tests/test_e2e_marker.py",
+    "tests/test_e2e_temple.py",  # full
+    "tests/test_e2e_marker.py",  # full
     "tests/engine/test_report.py",
-    "tests/test_e2e_indoor.py",
     "tests/test_e2e_data.py",
     "tests/test_e2e_array.py",
+    "tests/tasks/test_densify_planesweep.py",
+    "tests/tasks/test_depth_camera.py",
+    "tests/test_e2e_indoor.py",
     "tests/test_e2e_full.py",
     "tests/test_config_keys.py",
-    "tests/tasks/test_densify_planesweep.py",
     "tests/engine/test_faults.py",
-    "tests/tasks/test_depth_camera.py",
+    "tests/tasks/test_densify_pmvs.py",
     "tests/test_e2e_outdoor.py",
 )
 

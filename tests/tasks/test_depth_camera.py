@@ -12,7 +12,6 @@ from tasks.core.artifacts import DepthMap, InputError, SparseModel
 from tasks.core.depth import combine_scales, depth_normals, filter_depth
 from tasks.core.geometry import intrinsics, invert_pose, project, transform
 from tasks.dense import depth_camera as DC
-from tasks.sparse.ingest import IngestConfig
 from tests.tasks.planning import stand_in
 
 W, H = 160, 120
@@ -278,43 +277,33 @@ def test_planner_refuses_bad_registration():
 
 
 @pytest.mark.slow
-def test_indoor_scale_from_depth_camera(tmp_path):
+def test_indoor_scale_from_depth_camera(tmp_path, tmp_path_factory):
     """sfm=colmap (arbitrary units) on the built-in scene: the depth camera gives the scale.
 
-    Then TSDF fusion of the registered frames (model units) scored against the GT mesh.
+    Then TSDF fusion of the registered frames (model units) scored against the GT mesh.  On
+    the cache the end-to-end modules share: the SfM (and the depth camera's tasks) of the
+    README's job are this run's.
     """
     import json
 
-    import tasks.datasets.indoor as SC
-    import tasks.fusion.tsdf as F
-    import tasks.sparse.sfm as SFM
-    from pipeline.app import run
+    from tests.conftest import cli, shared_cache
 
-    cfg = {
-        "dataset": {
-            "impl": "tasks.datasets.indoor:plan_indoor",
-            **SC.DEFAULT_PARAMS,
-            "n_views": 12,
-        },
-        "ingest": {
-            "impl": "tasks.sparse.ingest:plan_ingest",
-            **defaults(IngestConfig, min_images=3),
-        },
-        "sfm": {
-            "impl": "tasks.sparse.sfm:plan_colmap",
-            **SFM.DEFAULT_PARAMS,
-        },
-        "depth_camera": {"impl": "tasks.dense.depth_camera:plan_depth_camera", **DC.DEFAULT_PARAMS},
-        "fuse": {"impl": "tasks.fusion.tsdf:plan_tsdf", **F.DEFAULT_PARAMS, "voxel_size_m": 0.005},
-        "cache": {"root": str(tmp_path / "cache")},
-        "cluster": {"kind": "threads", "workers": 2},
-    }
-    run(cfg, tmp_path / "run")
-    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    run_dir = tmp_path / "run"
+    cli(
+        "+experiment=indoor_dense",
+        "~views",
+        "~densify",
+        "depth_camera=default",
+        "fuse=tsdf",
+        "fuse.voxel_size_m=0.005",
+        f"hydra.run.dir={run_dir}",
+        f"cache.root={shared_cache(tmp_path_factory)}",
+    )
+    m = json.loads((run_dir / "metrics.json").read_text())
     assert m["scale.frames"] >= 10
     assert m["scale.rel_error"] <= 0.01
     assert m["depth_camera.fscore"] > 0.8
     for obj in ("box", "cylinder", "sphere", "block"):
         assert m[f"depth_camera.{obj}.completeness"] > 0.7
     assert m["tsdf.fscore"] > 0.85 and m["tsdf.accuracy_median_m"] < 0.003
-    assert (tmp_path / "run" / "tsdf_mesh.ply").stat().st_size > 0
+    assert (run_dir / "tsdf_mesh.ply").stat().st_size > 0
