@@ -369,9 +369,7 @@ def render_view(scene: SceneModel, index: int, params: dict, partner: bool = Tru
 
     ss, sh, lb = p["supersample"], bool(p["shadows"]), float(p["lod_bias"])
     rgb = r.render_rgb(K, pose, W, H, ss, sh, lb)
-    rgb_right = (
-        r.render_rgb(K, pose_right, W, H, ss, sh, lb) if partner else np.zeros((0, 0, 3), np.uint8)
-    )
+    rgb_right = render_partner(scene, index, p) if partner else np.zeros((0, 0, 3), np.uint8)
 
     dcam = _depth_camera(r, scene, pose, p, np.random.default_rng([int(scene.seed), 1, index]))
     return RenderedView(

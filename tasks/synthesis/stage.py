@@ -182,18 +182,20 @@ def synthesise_view(method: str, params, target, sources: list[Source], K, pose)
     )
 
 
-def _view_from_densify(method, params, image, model, sources: list[Source]) -> SynthView:
-    name = image.name
+def _target_problem(image, model) -> str:
+    """Why the held-out ``image`` cannot be synthesised from ``model``'s cameras ("" if it can)."""
     names = list(model.names)
-    if (
-        not image.ok
-        or name not in names
-        or not bool(np.asarray(model.registered)[names.index(name)])
-    ):
-        problem = "image unreadable" if not image.ok else "not registered by sfm"
-        log.warning("synthesize: view %s not synthesised: %s", name, problem)
-        return SynthView(name=name, method=method, problem=problem)
-    i = names.index(name)
+    if not image.ok:
+        return "image unreadable"
+    if image.name not in names or not bool(np.asarray(model.registered)[names.index(image.name)]):
+        return "not registered by sfm"
+    return ""
+
+
+def _view_from_densify(method, params, image, model, sources: list[Source]) -> SynthView:
+    """``image`` (registered, :func:`_target_problem` empty) synthesised at its SfM camera."""
+    name = image.name
+    i = list(model.names).index(name)
     K = np.asarray(model.K[i], np.float64)
     dist = np.asarray(model.dist)[i] if len(model.dist) else None
     photo = undistort_rgb(np.asarray(image.rgb), K, dist)
@@ -208,10 +210,14 @@ def _view_from_renders(method, params, target, sources: list[Source]) -> SynthVi
 
 
 def _synthesise(method, params, target, sources: list, model=None, source_images=None):
-    srcs = _sources(params, sources, model, source_images)
     if params["depth"] == "ground_truth":  # target: a RenderedView
-        return _view_from_renders(method, params, target, srcs)
-    # target: an ImageArtifact, placed by the model
+        return _view_from_renders(method, params, target, _sources(params, sources))
+    # target: an ImageArtifact, placed by the model; its sources are built only if it can be
+    problem = _target_problem(target, model)
+    if problem:
+        log.warning("synthesize: view %s not synthesised: %s", target.name, problem)
+        return SynthView(name=target.name, method=method, problem=problem)
+    srcs = _sources(params, sources, model, source_images)
     return _view_from_densify(method, params, target, model, srcs)
 
 

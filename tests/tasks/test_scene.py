@@ -347,7 +347,8 @@ def test_plan_declares_one_scene_and_one_render_per_view():
     built = small.meta.fn(Params(small.meta.params, "dataset.scene"))
     node = small.renders["view_001"]
     rendered = node.fn(Params(node.params, node.label), scene=built)
-    np.testing.assert_array_equal(rendered.rgb, S.render_view(built, 1, PARAMS).rgb)
+    direct = S.render_view(built, 1, PARAMS)  # with its partner
+    np.testing.assert_array_equal(rendered.rgb, direct.rgb)
     assert rendered.rgb_right.size == 0  # the partner is stereo's task, below
     np.testing.assert_array_equal(built.textures, S.build_indoor_scene(SMALL).textures)
     # without stereo no partner is planned; with it, one per view, beside the same renders
@@ -358,7 +359,7 @@ def test_plan_declares_one_scene_and_one_render_per_view():
         f"dataset.render_right[view_00{i}]" for i in range(3)
     ]
     assert [n.key for n in with_stereo.renders.values()] == [n.key for n in out.renders.values()]
-    right = small.renders["view_001"]  # the partner task of the small scene, run
+    # the partner task of the small scene, run as the engine does
     g_small = GraphBuilder(
         config={
             "dataset": {
@@ -369,10 +370,10 @@ def test_plan_declares_one_scene_and_one_render_per_view():
             "stereo": {"impl": "x:y"},
         }
     )
-    node = g_small.stage("dataset").stereo_partners["view_001"]
-    assert node.inputs["scene"].key == small.meta.key and right.key != node.key
-    partner = node.fn(Params(node.params, node.label), scene=built)
-    np.testing.assert_array_equal(partner.rgb, S.render_view(built, 1, PARAMS).rgb_right)
+    right = g_small.stage("dataset").stereo_partners["view_001"]
+    assert right.inputs["scene"].key == small.meta.key and right.key != node.key
+    partner = right.fn(Params(right.params, right.label), scene=built)
+    np.testing.assert_array_equal(partner.rgb, direct.rgb_right)
     _, seed = plan(n_views=3, seed=5)
     assert (
         seed.meta.key != out.meta.key

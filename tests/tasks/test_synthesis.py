@@ -84,3 +84,22 @@ def test_a_novel_frame_between_two_sources_reproduces_the_scene():
     assert psnr(frame.rgb, truth, np.ones((H, W), bool)) > 33.0
     assert frame.sources == ["l", "r"]
     np.testing.assert_allclose(frame.cam_from_world, compose(np.eye(3), -np.array(target)))
+
+
+def test_a_held_out_view_that_cannot_be_placed_says_why_and_builds_no_sources():
+    from tasks.core.artifacts import ImageArtifact
+
+    model = SimpleNamespace(names=["a", "b"], registered=np.array([True, False]))
+    photo = np.zeros((4, 4, 3), np.uint8)
+    ok_a = ImageArtifact(name="a", source="file", ok=True, rgb=photo)
+    unread = ImageArtifact(name="a", source="file", ok=False, problem="bad")
+    unregistered = ImageArtifact(name="b", source="file", ok=True, rgb=photo)
+    elsewhere = ImageArtifact(name="c", source="file", ok=True, rgb=photo)
+    assert stage._target_problem(ok_a, model) == ""
+    assert stage._target_problem(unread, model) == "image unreadable"
+    assert stage._target_problem(unregistered, model) == "not registered by sfm"
+    assert stage._target_problem(elsewhere, model) == "not registered by sfm"
+    params = {"depth": "densify"}
+    # sources=None: building them would fail, so a result proves none were built
+    out = stage._synthesise("dibr", params, unregistered, None, model, None)
+    assert out.name == "b" and out.problem == "not registered by sfm" and out.method == "dibr"
