@@ -72,12 +72,48 @@ def scale_k(K: np.ndarray, s: float) -> np.ndarray:
     return out
 
 
-class _Renderer:
-    """Per-scene render state: the ray-casting scene and a mip-mapped texture atlas."""
+class _Textures:
+    """A scene's textures as a mip-mapped atlas (uint16, linear light): the part of the render
+    state that depends on the textures alone, shared by every scene with the same textures
+    (:func:`_texture_state`; the frames of a moving scene differ only in geometry).
 
-    def __init__(self, scene: SceneModel) -> None:
+    Texture t's mip chain lies in rows [t S, (t + 1) S), level 0 at column 0, level l >= 1
+    (size S / 2^l) at column S, row S (1 - 2^(1 - l)).
+    """
+
+    def __init__(self, textures: np.ndarray) -> None:
         import cv2
 
+        tex = np.asarray(textures)
+        if tex.ndim != 4 or tex.shape[1] != tex.shape[2] or tex.shape[3] != 3:
+            raise ValueError(f"{tex.shape=} but expected (T, S, S, 3) textures")
+        n_tex, size = tex.shape[0], tex.shape[1]
+        self.size = size
+        self.n_levels = int(math.log2(size)) + 1
+        if n_tex * size >= 32767:
+            raise ValueError(f"{n_tex} textures of {size} px exceed cv2.remap's 32767 rows")
+        self.level_size = np.array([size >> lv for lv in range(self.n_levels)], np.float32)
+        self.level_x = np.array([0] + [size] * (self.n_levels - 1), np.float32)
+        self.level_y = np.array(
+            [0] + [size - (size >> (lv - 1)) for lv in range(1, self.n_levels)], np.float32
+        )
+        atlas = np.zeros((n_tex * size, size + size // 2, 3), np.uint16)
+        for t in range(n_tex):
+            level = SRGB_TO_LINEAR[tex[t]]
+            for lv in range(self.n_levels):
+                s = size >> lv
+                if lv:
+                    level = cv2.resize(level, (s, s), interpolation=cv2.INTER_AREA)
+                x0, y0 = int(self.level_x[lv]), t * size + int(self.level_y[lv])
+                atlas[y0 : y0 + s, x0 : x0 + s] = np.round(level * 65535.0).astype(np.uint16)
+        self.atlas = atlas
+
+
+class _Renderer:
+    """Per-scene render state: the ray-casting scene, per-face shading data and the
+    mip-mapped texture atlas (a :class:`_Textures`, possibly shared with other scenes)."""
+
+    def __init__(self, scene: SceneModel, textures: _Textures | None = None) -> None:
         o3d = _o3d()
         self.o3d = o3d
         verts = np.asarray(scene.gt_vertices, np.float32)
@@ -88,12 +124,12 @@ class _Renderer:
         self.face_normals = np.asarray(scene.face_normals, np.float32)
         self.face_material = np.asarray(scene.face_material, np.int64)
         self.face_object = np.asarray(scene.gt_face_object, np.int16)
-        tex = np.asarray(scene.textures)
-        if tex.ndim != 4 or tex.shape[1] != tex.shape[2] or tex.shape[3] != 3:
-            raise ValueError(f"{tex.shape=} but expected (T, S, S, 3) textures")
-        n_tex, size = tex.shape[0], tex.shape[1]
+        if textures is None:
+            textures = _Textures(scene.textures)
+        self.textures = textures
+        size = textures.size
         self.size = size
-        self.n_levels = int(math.log2(size)) + 1
+        self.n_levels = textures.n_levels
         # texel size (m) per face, from 3D area vs uv area
         a, b, c = (np.asarray(scene.gt_vertices)[scene.gt_faces[:, k]] for k in range(3))
         area3 = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
@@ -112,25 +148,10 @@ class _Renderer:
         fuv = self.face_uv
         self.face_uv_lin = np.hstack([fuv[:, 0], fuv[:, 1] - fuv[:, 0], fuv[:, 2] - fuv[:, 0]])
         self.face_row0 = (self.face_material * size).astype(np.float32)
-        # atlas (uint16, linear light): texture t's mip chain in rows [t S, (t + 1) S), level 0
-        # at column 0, level l >= 1 (size S / 2^l) at column S, row S (1 - 2^(1 - l))
-        if n_tex * size >= 32767:
-            raise ValueError(f"{n_tex} textures of {size} px exceed cv2.remap's 32767 rows")
-        self.level_size = np.array([size >> lv for lv in range(self.n_levels)], np.float32)
-        self.level_x = np.array([0] + [size] * (self.n_levels - 1), np.float32)
-        self.level_y = np.array(
-            [0] + [size - (size >> (lv - 1)) for lv in range(1, self.n_levels)], np.float32
-        )
-        atlas = np.zeros((n_tex * size, size + size // 2, 3), np.uint16)
-        for t in range(n_tex):
-            level = SRGB_TO_LINEAR[tex[t]]
-            for lv in range(self.n_levels):
-                s = size >> lv
-                if lv:
-                    level = cv2.resize(level, (s, s), interpolation=cv2.INTER_AREA)
-                x0, y0 = int(self.level_x[lv]), t * size + int(self.level_y[lv])
-                atlas[y0 : y0 + s, x0 : x0 + s] = np.round(level * 65535.0).astype(np.uint16)
-        self.atlas = atlas
+        self.level_size = textures.level_size
+        self.level_x = textures.level_x
+        self.level_y = textures.level_y
+        self.atlas = textures.atlas
         lights = scene.lights
         if not lights:
             raise ValueError("the scene has no lights (SceneModel.lights is empty)")
@@ -281,36 +302,68 @@ def _o3d():
     return import_open3d()
 
 
-def _scene_key(scene: SceneModel) -> str:
-    """Digest of everything the render state depends on (a reloaded scene hits the cache)."""
+def _texture_key(scene: SceneModel) -> str:
+    """Digest of the scene's textures (what :class:`_Textures` depends on)."""
+    h = hashlib.blake2b(digest_size=20)
+    a = np.ascontiguousarray(scene.textures)
+    h.update(f"textures{a.dtype.str}{a.shape}".encode())
+    h.update(memoryview(a).cast("B"))
+    return h.hexdigest()
+
+
+def _scene_key(scene: SceneModel, texture_key: str) -> str:
+    """Digest of everything the render state depends on (a reloaded scene hits the cache):
+    the geometry, materials, uv, shading normals and lights, and ``texture_key``
+    (:func:`_texture_key` of the scene)."""
     h = hashlib.blake2b(digest_size=20)
     for name in ("gt_vertices", "gt_faces", "gt_face_object", "face_material", "face_uv"):
         a = np.ascontiguousarray(getattr(scene, name))
         h.update(f"{name}{a.dtype.str}{a.shape}".encode())
         h.update(a.tobytes())
-    for name in ("face_normals", "textures"):
-        a = np.ascontiguousarray(getattr(scene, name))
-        h.update(f"{name}{a.dtype.str}{a.shape}".encode())
-        h.update(memoryview(a).cast("B"))
+    a = np.ascontiguousarray(scene.face_normals)
+    h.update(f"face_normals{a.dtype.str}{a.shape}".encode())
+    h.update(memoryview(a).cast("B"))
+    h.update(texture_key.encode())
     h.update(json.dumps(scene.lights, sort_keys=True).encode())
     return h.hexdigest()
 
 
-_RENDERERS: list = []  # [(content key, renderer)], most recent last
+# Render states, most recent last: [(content key, renderer)] and [(texture key, textures)].
+# A scene whose geometry changed but not its textures (a frame of tasks.datasets.dynamic)
+# gets a renderer of its own around the cached atlas: only the ray-casting scene and the
+# per-face arrays are built again (about 0.1 s for the indoor room instead of 0.8 s).
+_RENDERERS: list = []
+_TEXTURES: list = []
+_KEEP = 2  # of each
 _RENDERERS_LOCK = threading.Lock()  # render tasks of one process run in threads
 
 
+def _texture_state(scene: SceneModel, key: str) -> _Textures:
+    """The cached :class:`_Textures` of ``scene`` (``key``: its :func:`_texture_key`);
+    call with ``_RENDERERS_LOCK`` held."""
+    for i, (k, t) in enumerate(_TEXTURES):
+        if k == key:
+            _TEXTURES.append(_TEXTURES.pop(i))
+            return t
+    t = _Textures(scene.textures)
+    _TEXTURES.append((key, t))
+    del _TEXTURES[:-_KEEP]
+    return t
+
+
 def _renderer(scene: SceneModel) -> _Renderer:
-    """The cached render state of ``scene`` (keyed by content; the two latest are kept)."""
-    key = _scene_key(scene)
+    """The cached render state of ``scene`` (keyed by content; the two latest are kept, and
+    the two latest texture atlases, shared by scenes with the same textures)."""
+    tkey = _texture_key(scene)
+    key = _scene_key(scene, tkey)
     with _RENDERERS_LOCK:
         for i, (k, r) in enumerate(_RENDERERS):
             if k == key:
                 _RENDERERS.append(_RENDERERS.pop(i))
                 return r
-        r = _Renderer(scene)
+        r = _Renderer(scene, _texture_state(scene, tkey))
         _RENDERERS.append((key, r))
-        del _RENDERERS[:-2]
+        del _RENDERERS[:-_KEEP]
         return r
 
 
@@ -346,7 +399,8 @@ def render_view(scene: SceneModel, index: int, params: dict, partner: bool = Tru
     ``(scene.seed, index)``.  The render state (BVH, mip-mapped texture atlas, about 0.1 GB
     for the default 12 textures of 1024 px) is cached for the two most recently rendered
     scenes, keyed by a digest of the scene's content, so a scene reloaded from storage reuses
-    it.
+    it; the atlas alone is cached by a digest of the textures, so scenes that differ only in
+    geometry (the frames of :mod:`tasks.datasets.dynamic`) share it.
     """
     p = check_render_params(params)
     n = len(scene.names)
