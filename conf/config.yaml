@@ -17,7 +17,9 @@ defaults:
   - evaluate: null       # heldout: render the textured mesh at held-out views, PSNR/SSIM
   - terrain: null        # dem: absolute depth of outdoor photos from an elevation model
   - enhance: null        # all | dehaze | dof | refocus: what depth makes possible on a photo
+  - depth_align: null    # fit: relative (monocular) depth made metric by a per-image fit
   - synthesize: null     # dibr | mpi: held-out views rendered from the others' depth maps
+  - future: null         # mpi | dibr: next frames of a sequence predicted from earlier ones
   - cluster: threads     # threads | processes | distributed
   - _self_
 

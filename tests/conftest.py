@@ -48,6 +48,7 @@ LONG_MODULES = (
     "tests/engine/test_faults.py",
     "tests/tasks/test_densify_pmvs.py",
     "tests/test_e2e_outdoor.py",
+    "tests/test_e2e_dynamic.py",
 )
 
 

@@ -87,6 +87,23 @@ BASES = {
     "indoor_mpi": ["+experiment=indoor", *SMALL_INDOOR, "synthesize=mpi", *NOVEL],
     "redwood": ["+experiment=redwood_tsdf"],
     "indoor_tsdf": ["dataset=indoor", "~sfm", "fuse=tsdf"],
+    # the moving scene's sequence, small; nothing computed
+    "dynamic": ["dataset=dynamic", "~sfm", "dataset.width=160", "dataset.height=120"],
+    # the next-frame prediction on it (the preset), small; the scene's metadata computed
+    "dynamic_future": ["+experiment=dynamic", "dataset.width=160", "dataset.height=120"],
+    "dynamic_future_dibr": [
+        "+experiment=dynamic",
+        "dataset.width=160",
+        "dataset.height=120",
+        "future=dibr",
+    ],  # fmt: skip
+    # relative depth aligned to the depth camera's samples; no SfM, nothing computed
+    "indoor_depth_align": [
+        "dataset=indoor",
+        "~sfm",
+        "depth_align=fit",
+        "depth_align.relative=synthetic",
+    ],
     # the camera array: the graph tests/test_array.py runs end to end
     "array": ARRAY_E2E,
     # the same with the adaptive choice of its views
@@ -132,6 +149,10 @@ OPTION_BASE = {
     ("dataset", "array"): "array",
     ("densify", "multibaseline"): "array",
     ("views", "array"): "array_select",
+    ("dataset", "dynamic"): "dynamic",
+    ("future", "mpi"): "dynamic_future",
+    ("future", "dibr"): "dynamic_future_dibr",
+    ("depth_align", "fit"): "indoor_depth_align",
 }
 NEEDS_DATA = {
     "temple": "temple_ring",
@@ -207,11 +228,23 @@ ALTERNATIVES = {
     "dataset.heldout_outside": [[2.0, 5.0], [5.0, 2.0]],
     "densify.occlusion": "sides",
     "densify.subpixel": "parabola",
+    # relative=onnx plans with any existing file as the model (planning only hashes it)
+    "depth_align.relative": {"relative": "onnx", "model": __file__},
+    "depth_align.metric": "depth_camera",  # the base's auto resolves to it: only keys change
+    "depth_align.output": "depth",
+    "depth_align.input_width": 64,
+    "depth_align.input_height": 48,
+    "depth_align.max_depth_m": 5.0,
+    "future.depth": "depth_camera",
+    "future.ssim_window": 9,
+    "future.extrapolation": "twist",
+    "future.flow_preset": "fast",
 }
-TOGETHER = {"dataset.intrinsics"}
+TOGETHER = {"dataset.intrinsics", "depth_align.relative"}
 # Not a key ingredient by design: the data folder (its files' contents are; moving it keeps
-# every key, tests/test_e2e_data.py) and the planner's name.
-NOT_KEYED = {"impl", "path", "dem_file", "ortho_file"}
+# every key, tests/test_e2e_data.py) and the planner's name; depth_align's model file and
+# folder of relative maps likewise (their files' contents are in the keys).
+NOT_KEYED = {"impl", "path", "dem_file", "ortho_file", "model", "relative_dir"}
 
 
 def _compose(overrides: list[str]) -> dict:

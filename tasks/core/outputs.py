@@ -185,3 +185,22 @@ class SynthesizeOutput:
     views: dict[str, Node]  # SynthView by view name
     metrics: Node | None = None  # Metrics synth.*
     novel: Node | None = None  # NovelPath of synthesize.novel_path (None: no novel cameras)
+
+
+@dataclass(frozen=True)
+class FutureOutput:
+    """``future``: next frames of a sequence predicted from two earlier ones."""
+
+    predictions: dict[str, Node]  # FuturePrediction by predicted frame name
+    scores: dict[str, Node]  # FutureScore by predicted frame name
+    metrics: Node  # FutureMetrics (future.*)
+
+
+@dataclass(frozen=True)
+class DepthAlignOutput:
+    """``depth_align``: relative (monocular) depth made metric by a per-image fit."""
+
+    # DepthMap by view (tasks.dense.depth_align.AlignedDepth: the fit and its scores too), in
+    # the frame of its metric samples: the dataset's (depth camera) or the SfM model's (sfm)
+    depth_maps: dict[str, Node]
+    metrics: Node | None = None  # Metrics depth_align.*
