@@ -232,7 +232,7 @@ def predict_frame(a: Frame, b: Frame, K, pose, time_c: float, width: int, height
         })  # fmt: skip
     layers.insert(0, Layer(b.rgb, np.where(moving, np.nan, b.depth_z_m), b.K, b.cam_from_world))
     groups.insert(0, 0)
-    # f(n - gap): the pixels that moved there (flow partners of the moving ones) left out
+    # f(n - gap), without what moved (f(n)'s moving pixels moved back into it by their motions)
     a_moving = _moved_in_a(a, b, motions)
     layers.append(Layer(a.rgb, np.where(a_moving, np.nan, a.depth_z_m), a.K, a.cam_from_world))
     groups.append(1)
