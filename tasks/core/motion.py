@@ -49,7 +49,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tasks.core.geometry import backproject_map, check_pose, umeyama
+from tasks.core.geometry import backproject_map, check_pose, project_uvz, umeyama
+from tasks.core.image import to_gray
 
 
 @dataclass(frozen=True)
@@ -109,6 +110,12 @@ def dense_flow(rgb_from: np.ndarray, rgb_to: np.ndarray, preset: str = "medium")
     return dis.calc(a, b, None)
 
 
+def _grey(rgb: np.ndarray) -> np.ndarray:
+    """(H, W) float32 grey levels 0..255 of a uint8 RGB image (:func:`tasks.core.image.to_gray`
+    in 8-bit units: the colour tolerances here are in grey levels)."""
+    return to_gray(rgb) * np.float32(255.0)
+
+
 def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray, nearest: bool) -> np.ndarray:
     """``img`` at float pixels (u, v) (each (H, W)); NaN (or 0 for integers) outside."""
     import cv2
@@ -156,19 +163,14 @@ def moving_mask(
     rel_motion: float = 0.01,
     max_fb_px: float = 1.5,
     open_px: int = 2,
-    static_check: bool = True,
-    depth_tol: float = 0.01,
-    colour_tol: float = 8.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pixels of B that moved between A and B.
+    """Pixels of B that the flow moves between A and B.
 
     Returns ``(moving (H, W) bool, X_b, X_a)`` (the scene flow of :func:`scene_flow`).  A
-    pixel moved when its 3D displacement exceeds ``min_motion_m + rel_motion * depth``, its
-    flow is forward-backward consistent within ``max_fb_px`` and (``static_check``) the
-    static model fails there: its point seen from A has another depth or colour in A
-    (:func:`_residual` > 1; flow errors on a static texture pass the first two tests but
-    not this one); the mask is then opened with a disk of radius ``open_px`` (isolated
-    errors go)."""
+    pixel moved when its 3D displacement exceeds ``min_motion_m + rel_motion * depth`` and
+    its flow is forward-backward consistent within ``max_fb_px``; the mask is then opened
+    with a disk of radius ``open_px`` (isolated errors go).  Whether the static model fails
+    there too is :func:`estimate_motions`' test, per segment."""
     import cv2
 
     Xb, Xa = scene_flow(a, b, flow_ba)
@@ -182,14 +184,6 @@ def moving_mask(
     z = np.asarray(b.depth_z_m, np.float64)
     with np.errstate(invalid="ignore"):
         moving = (disp > min_motion_m + rel_motion * z) & (fb <= max_fb_px)
-    if static_check:
-        # and the static model fails there: B's point, where A's camera sees it, has another
-        # depth or colour in A (a point A's surface hides is no evidence: residual 0)
-        ga = cv2.cvtColor(np.ascontiguousarray(a.rgb, np.uint8), cv2.COLOR_RGB2GRAY)
-        gb = cv2.cvtColor(np.ascontiguousarray(b.rgb, np.uint8), cv2.COLOR_RGB2GRAY)
-        res = _residual(Xb, a, gb.astype(np.float32), ga.astype(np.float32), depth_tol,
-                        colour_tol, occluded_ok=1e-6)  # fmt: skip
-        moving &= res > 1.0
     if open_px > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * open_px + 1, 2 * open_px + 1))
         moving = cv2.morphologyEx(moving.astype(np.uint8), cv2.MORPH_OPEN, k).astype(bool)
@@ -295,13 +289,8 @@ def _residual(
     project: |dz| / (z depth_tol) + |dI| / colour_tol; inf outside or without depth.
     ``occluded_ok`` > 0: points behind the other frame's surface there (it could not see
     them: no evidence either way) get this residual instead."""
-    pose = check_pose(other.cam_from_world)
-    Xc = X @ pose[:, :3].T + pose[:, 3]
-    z = Xc[..., 2]
-    K = np.asarray(other.K, np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        u = K[0, 0] * Xc[..., 0] / z + K[0, 2]
-        v = K[1, 1] * Xc[..., 1] / z + K[1, 2]
+    K, pose = np.asarray(other.K, np.float64), check_pose(other.cam_from_world)
+    u, v, z = (c.reshape(X.shape[:-1]) for c in project_uvz(K, pose, X.reshape(-1, 3)))
     zo = _sample(other.depth_z_m, u, v, nearest=True)
     go = _sample(grey_other, u, v, nearest=False)
     with np.errstate(invalid="ignore"):
@@ -329,7 +318,9 @@ def _hull(mask: np.ndarray) -> np.ndarray:
 
 def assign_motion(
     a: Frame,
-    b: Frame,
+    Xb: np.ndarray,
+    grey_a: np.ndarray,
+    grey_b: np.ndarray,
     motions: list[np.ndarray],
     seeds: list[np.ndarray],
     band_px: int = 6,
@@ -339,7 +330,9 @@ def assign_motion(
 ) -> list[np.ndarray]:
     """Re-label B's pixels in and around each seed segment by the model that explains them.
 
-    Each pixel's point X_B moved back by a candidate model (static: identity, or a
+    ``Xb`` (H, W, 3) B's points in the world (:func:`scene_flow`), ``grey_a`` / ``grey_b``
+    the frames' grey levels (:func:`_grey`).  Each pixel's point X_B moved back by a
+    candidate model (static: identity, or a
     segment's M^-1) is compared with A's depth and colour there (:func:`_residual`).
     Inside a seed's filled convex hull (where flow found the segment, and the texture-poor
     parts of the same object it skipped) a pixel joins the segment unless the static model
@@ -352,22 +345,19 @@ def assign_motion(
 
     if not motions:
         return []
-    X = backproject_map(b.depth_z_m, b.K, b.cam_from_world)
-    ga = cv2.cvtColor(np.ascontiguousarray(a.rgb, np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
-    gb = cv2.cvtColor(np.ascontiguousarray(b.rgb, np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band_px + 1, 2 * band_px + 1))
     hulls = [_hull(sd) for sd in seeds]
     regions = [cv2.dilate(hl.astype(np.uint8), k).astype(bool) for hl in hulls]
     region = np.logical_or.reduce(regions)
     ys, xs = np.nonzero(region)
-    Xr = X[ys, xs][None]  # (1, n, 3): _residual works on any (..., 3)
-    gr = gb[ys, xs][None]
-    static = _residual(Xr, a, gr, ga, depth_tol, colour_tol, occluded_ok=0.25)[0]
+    Xr = Xb[ys, xs][None]  # (1, n, 3): _residual works on any (..., 3)
+    gr = grey_b[ys, xs][None]
+    static = _residual(Xr, a, gr, grey_a, depth_tol, colour_tol, occluded_ok=0.25)[0]
     best_k = np.full(len(ys), -1)
     best_r = np.full(len(ys), np.inf)
     for i, M in enumerate(motions):
         Minv = np.linalg.inv(to_matrix(M))
-        r = _residual(Xr @ Minv[:3, :3].T + Minv[:3, 3], a, gr, ga, depth_tol, colour_tol)[0]
+        r = _residual(Xr @ Minv[:3, :3].T + Minv[:3, 3], a, gr, grey_a, depth_tol, colour_tol)[0]
         inside = hulls[i][ys, xs]
         near = regions[i][ys, xs]
         # inside the hull the segment is the prior: a pixel stays with it unless the static
@@ -386,15 +376,15 @@ def assign_motion(
     return out
 
 
-def _merge_similar(seeds, motions, Xa, Xb, threshold_m: float):
+def _merge_similar(seeds, motions, Xa, Xb, valid, threshold_m: float):
     """Segments whose motions move each other's points alike (median difference below
     ``threshold_m``) are one rigid body cut apart (by a texture-poor stretch): merged and
-    refitted."""
+    refitted.  ``valid``: the pixels whose points are known in both frames."""
     i = 0
     while i < len(seeds):
         j = i + 1
         while j < len(seeds):
-            both = (seeds[i] | seeds[j]) & np.isfinite(Xa).all(axis=2) & np.isfinite(Xb).all(axis=2)
+            both = (seeds[i] | seeds[j]) & valid
             P = Xa[both]
             Mi, Mj = motions[i], motions[j]
             d = np.linalg.norm(
@@ -432,14 +422,10 @@ def estimate_motions(
     (:func:`_merge_similar`)."""
     flow_ba = dense_flow(b.rgb, a.rgb, flow_preset)
     flow_ab = dense_flow(a.rgb, b.rgb, flow_preset)
-    flowing, Xb, Xa = moving_mask(a, b, flow_ba, flow_ab, min_motion_m, rel_motion,
-                                  static_check=False)  # fmt: skip
-    import cv2
-
-    ga = cv2.cvtColor(np.ascontiguousarray(a.rgb, np.uint8), cv2.COLOR_RGB2GRAY)
-    gb = cv2.cvtColor(np.ascontiguousarray(b.rgb, np.uint8), cv2.COLOR_RGB2GRAY)
-    static = _residual(Xb, a, gb.astype(np.float32), ga.astype(np.float32), 0.01, 8.0,
-                       occluded_ok=1e-6)  # fmt: skip
+    flowing, Xb, Xa = moving_mask(a, b, flow_ba, flow_ab, min_motion_m, rel_motion)
+    valid = np.isfinite(Xa).all(axis=2) & np.isfinite(Xb).all(axis=2)
+    grey_a, grey_b = _grey(a.rgb), _grey(b.rgb)
+    static = _residual(Xb, a, grey_b, grey_a, 0.01, 8.0, occluded_ok=1e-6)
     seeds, motions = [], []
     # a segment: a region the flow moves (it finds an object's extent well), where the static
     # model fails: its median residual above ``static_fail`` (flow errors on a static
@@ -448,7 +434,7 @@ def estimate_motions(
     for seg in segments(flowing, min_pixels):
         if np.median(np.minimum(static[seg], 10.0)) <= static_fail:
             continue
-        ok = seg & np.isfinite(Xa).all(axis=2) & np.isfinite(Xb).all(axis=2)
+        ok = seg & valid
         if ok.sum() < 3:
             continue
         M, inl = fit_rigid(Xa[ok], Xb[ok], ransac_threshold_m, seed=seed)
@@ -461,13 +447,13 @@ def estimate_motions(
             continue
         seeds.append(seg)
         motions.append(M)
-    seeds, motions = _merge_similar(seeds, motions, Xa, Xb, ransac_threshold_m)
-    masks = assign_motion(a, b, motions, seeds, band_px=band_px)
+    seeds, motions = _merge_similar(seeds, motions, Xa, Xb, valid, ransac_threshold_m)
+    masks = assign_motion(a, Xb, grey_a, grey_b, motions, seeds, band_px=band_px)
     out = []
     for m, M, sd in zip(masks, motions, seeds, strict=True):
         if m.sum() < min_pixels:
             continue
-        ok = sd & np.isfinite(Xa).all(axis=2) & np.isfinite(Xb).all(axis=2)
+        ok = sd & valid
         err = np.linalg.norm(Xa[ok] @ M[:3, :3].T + M[:3, 3] - Xb[ok], axis=1)
         out.append(SegmentMotion(mask=m, motion=M, n_pixels=int(m.sum()),
                                  inliers=float(np.mean(err < ransac_threshold_m)),
