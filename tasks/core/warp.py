@@ -321,21 +321,22 @@ def view_weights(
     return cv2.resize(weight, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
-def fill_holes(rgb: np.ndarray, covered: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 with the pixels outside ``covered`` filled from their surroundings by
-    push-pull (Gortler et al. 1996): the covered pixels are averaged down an image pyramid
-    (``cv2.resize`` INTER_AREA of colour times coverage, and of coverage), then every level,
-    from the coarsest, fills what the finer one lacks (blended by how much of each pixel the
-    finer level covers).  O(pixels), where ``cv2.inpaint`` grows with the holes' area (0.2 s
-    for a 10 % hole at 640 x 480).  Covered pixels are kept; nothing covered: black.
-    """
+def push_pull(values: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """(H, W) or (H, W, C) float32 ``values`` with the pixels outside ``known`` (H, W) filled
+    from their surroundings by push-pull (Gortler et al. 1996): the known values are averaged
+    down an image pyramid (``cv2.resize`` INTER_AREA of value times coverage, and of
+    coverage), then every level, from the coarsest, fills what the finer one lacks (blended
+    by how much of each pixel the finer level covers).  O(pixels).  Returns the filled
+    float32 array (known pixels too are the pyramid's value: take them from ``values``)."""
     import cv2
 
-    img = np.ascontiguousarray(rgb, np.uint8)
-    if covered.all() or not covered.any():
-        return img.copy()
-    w0 = covered.astype(np.float32)
-    levels = [(img.astype(np.float32) * w0[..., None], w0)]
+    v = np.asarray(values, np.float32)
+
+    def per_pixel(w):  # a coverage (H, W) against values (H, W) or (H, W, C)
+        return w[..., None] if v.ndim == 3 else w
+
+    w0 = np.asarray(known).astype(np.float32)
+    levels = [(v * per_pixel(w0), w0)]
     while min(levels[-1][1].shape) > 1:
         c, w = levels[-1]
         size = ((c.shape[1] + 1) // 2, (c.shape[0] + 1) // 2)
@@ -343,13 +344,25 @@ def fill_holes(rgb: np.ndarray, covered: np.ndarray) -> np.ndarray:
                        cv2.resize(w, size, interpolation=cv2.INTER_AREA)))  # fmt: skip
 
     def normalised(c, w):
-        return c / np.maximum(w, 1e-6)[..., None]
+        return c / per_pixel(np.maximum(w, 1e-6))
 
     fill = normalised(*levels[-1])
     for c, w in reversed(levels[:-1]):
         up = cv2.resize(fill, (c.shape[1], c.shape[0]), interpolation=cv2.INTER_LINEAR)
-        a = np.minimum(w * 4.0, 1.0)[..., None]  # a quarter covered is enough to trust
+        a = per_pixel(np.minimum(w * 4.0, 1.0))  # a quarter covered is enough to trust
         fill = a * normalised(c, w) + (1.0 - a) * up
+    return fill
+
+
+def fill_holes(rgb: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 with the pixels outside ``covered`` filled from their surroundings by
+    push-pull (:func:`push_pull`), where ``cv2.inpaint`` grows with the holes' area (0.2 s
+    for a 10 % hole at 640 x 480).  Covered pixels are kept; nothing covered: black.
+    """
+    img = np.ascontiguousarray(rgb, np.uint8)
+    if covered.all() or not covered.any():
+        return img.copy()
+    fill = push_pull(img.astype(np.float32), covered)
     out = img.copy()
     hole = ~covered
     out[hole] = np.clip(np.rint(fill[hole]), 0, 255).astype(np.uint8)

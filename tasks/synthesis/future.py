@@ -69,7 +69,8 @@ from pipeline.artifacts import Artifact, Metrics
 from pipeline.artifacts import empty as _empty
 from pipeline.graph import PlanError
 from pipeline.taskdef import schema, task
-from tasks.core.geometry import backproject_map, check_pose, rotation_angle_deg
+from tasks.core.evaluation import side_by_side
+from tasks.core.geometry import backproject_map, check_pose, project_uvz, rotation_angle_deg
 from tasks.core.image import write_picture
 from tasks.core.motion import Frame, estimate_motions, extrapolate, extrapolate_about, to_matrix
 from tasks.core.outputs import FutureOutput
@@ -81,6 +82,7 @@ from tasks.core.warp import (
     fill_holes,
     forward_warp_depth,
     mpi_plane_depths,
+    push_pull,
     render_mpi,
 )
 
@@ -263,10 +265,9 @@ def _moved_in_a(a: Frame, b: Frame, motions: list) -> np.ndarray:
         Minv = np.linalg.inv(s.motion)
         P = X[s.mask]
         P = P[np.isfinite(P).all(axis=1)] @ Minv[:3, :3].T + Minv[:3, 3]
-        Xc = P @ pa[:, :3].T + pa[:, 3]
-        ok = Xc[:, 2] > 1e-6
-        u = np.rint(K[0, 0] * Xc[ok, 0] / Xc[ok, 2] + K[0, 2]).astype(int)
-        v = np.rint(K[1, 1] * Xc[ok, 1] / Xc[ok, 2] + K[1, 2]).astype(int)
+        u, v, z = project_uvz(K, pa, P)
+        ok = z > 1e-6
+        u, v = np.rint(u[ok]).astype(int), np.rint(v[ok]).astype(int)
         inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
         out[v[inside], u[inside]] = 1
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
@@ -296,12 +297,6 @@ def scores(pred: np.ndarray, real: np.ndarray, mask: np.ndarray | None, ssim_win
         "ssim": float(smap.mean(axis=2)[m].mean()),
         "rmse": float(np.sqrt(mse)),
     }
-
-
-def error_picture(pred: np.ndarray, real: np.ndarray, gain: float) -> np.ndarray:
-    err = np.abs(pred.astype(np.float32) - real.astype(np.float32)).mean(axis=2) * gain
-    e = np.clip(np.rint(err), 0, 255).astype(np.uint8)
-    return np.repeat(e[..., None], 3, axis=2)
 
 
 # ------------------------------------------------------------------------------------------
@@ -379,25 +374,12 @@ def fill_depth(depth_z_m: np.ndarray) -> np.ndarray:
     for colour): a depth map with holes (a filtered plane sweep's textureless walls, a depth
     camera's dropouts) would otherwise leave holes in every layer warped from it.  Known
     pixels are kept; nothing known: returned as is."""
-    import cv2
-
     d = np.asarray(depth_z_m, np.float32)
     known = np.isfinite(d) & (d > 0)
     if known.all() or not known.any():
         return d
-    w0 = known.astype(np.float32)
     inv = np.where(known, 1.0 / np.where(known, d, 1.0), 0.0).astype(np.float32)
-    levels = [(inv * w0, w0)]
-    while min(levels[-1][1].shape) > 1:
-        c, w = levels[-1]
-        size = ((c.shape[1] + 1) // 2, (c.shape[0] + 1) // 2)
-        levels.append((cv2.resize(c, size, interpolation=cv2.INTER_AREA),
-                       cv2.resize(w, size, interpolation=cv2.INTER_AREA)))  # fmt: skip
-    fill = levels[-1][0] / np.maximum(levels[-1][1], 1e-6)
-    for c, w in reversed(levels[:-1]):
-        up = cv2.resize(fill, (c.shape[1], c.shape[0]), interpolation=cv2.INTER_LINEAR)
-        a = np.minimum(w * 4.0, 1.0)
-        fill = a * (c / np.maximum(w, 1e-6)) + (1.0 - a) * up
+    fill = push_pull(inv, known)
     out = d.copy()
     with np.errstate(divide="ignore"):
         out[~known] = 1.0 / fill[~known]
@@ -414,10 +396,9 @@ def _predict_task(params, a_view, a_depth, b_view, b_depth, target) -> FuturePre
     b = frame_from(b_view, b_depth, p["depth"], tb, bool(p["fill_depth"]))
     if p["depth"] in ("ground_truth", "depth_camera") and hasattr(target, "depth_camera_mm"):
         K, pose = _camera(target)
-    else:
-        Kd, pose = _camera(target)
-        K = b.K  # one camera for the sequence
-        del Kd
+    else:  # a DepthFrame or DepthMap: its pose; the colour camera is the sequence's
+        _, pose = _camera(target)
+        K = b.K
     h, w = b.rgb.shape[:2]
     t0 = time.perf_counter()
     pred = predict_frame(a, b, K, pose, tc, w, h, str(params["method"]), p)
@@ -454,14 +435,13 @@ def _score_task(params, prediction: FuturePrediction, real) -> FutureScore:
     values["coverage"] = float(np.mean(prediction.covered))
     values["segments"] = len(prediction.segments)
     values["seconds"] = float(prediction.seconds)
-    g = float(params["error_gain"])
-    top = np.hstack([prediction.rgb, truth, error_picture(prediction.rgb, truth, g)])
-    bottom = np.hstack([prediction.static_rgb, prediction.hold_rgb,
-                        error_picture(prediction.static_rgb, truth, g)])  # fmt: skip
+    g, every = float(params["error_gain"]), np.ones(truth.shape[:2], bool)
+    top = side_by_side(prediction.rgb, truth, every, g)  # predicted | real | error
+    bottom = side_by_side(prediction.static_rgb, truth, every, g)
+    bottom[:, truth.shape[1] : 2 * truth.shape[1]] = (
+        prediction.hold_rgb
+    )  # static | hold | its error
     return FutureScore(name=prediction.name, values=values, panel=np.vstack([top, bottom]))
-
-
-MEAN_KEYS = ("psnr_db", "ssim", "rmse")
 
 
 def future_metrics(frames: list[FutureScore]) -> dict:
