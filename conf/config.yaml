@@ -20,6 +20,7 @@ defaults:
   - depth_align: null    # fit: relative (monocular) depth made metric by a per-image fit
   - synthesize: null     # dibr | mpi: held-out views rendered from the others' depth maps
   - future: null         # mpi | dibr: next frames of a sequence predicted from earlier ones
+  - training_data: null  # mvsnet: generated training scenes for densify=mvsnet
   - cluster: threads     # threads | processes | distributed
   - _self_
 

@@ -108,6 +108,17 @@ BASES = {
     "array": ARRAY_E2E,
     # the same with the adaptive choice of its views
     "array_select": [("views=array" if o == "views=default" else o) for o in ARRAY_E2E],
+    # generated MVS training scenes alone (no dataset); nothing computed
+    "mvsnet_data": ["+experiment=mvsnet_data"],
+    # a generated scene as a dataset (the preset), small; its view selection computed
+    "generated_dense": [
+        "+experiment=generated_dense",
+        "dataset.width=320",
+        "dataset.height=240",
+        "dataset.fx_range_px=[225.0,300.0]",
+        "dataset.n_views=8",
+        "dataset.texture_size=128",
+    ],
     "middlebury": [
         "dataset=stereo",
         f"dataset.path={DATA / 'middlebury_stereo'}",
@@ -153,6 +164,8 @@ OPTION_BASE = {
     ("future", "mpi"): "dynamic_future",
     ("future", "dibr"): "dynamic_future_dibr",
     ("depth_align", "fit"): "indoor_depth_align",
+    ("training_data", "mvsnet"): "mvsnet_data",
+    ("dataset", "generated"): "generated_dense",
 }
 NEEDS_DATA = {
     "temple": "temple_ring",
@@ -239,6 +252,11 @@ ALTERNATIVES = {
     "future.ssim_window": 9,
     "future.extrapolation": "twist",
     "future.flow_preset": "fast",
+    # fewer scenes (inert: the remaining scenes and the contact sheet of the first 8 keep
+    # their keys; more would add tasks)
+    "training_data.n_scenes": 40,
+    "training_data.texture_size": 256,  # a power of two
+    "dataset.texture_size": 256,  # a power of two (dataset=generated checks it when planning)
 }
 TOGETHER = {"dataset.intrinsics", "depth_align.relative"}
 # Not a key ingredient by design: the data folder (its files' contents are; moving it keeps

@@ -352,3 +352,27 @@ class TerrainModel(Artifact, stored_as="terrain_model"):
     origin_xy: list = field(default_factory=lambda: [0.0, 0.0])  # centre of cell (0, 0)
     colour: np.ndarray = _empty(0, 0, 3, dtype=np.uint8)  # (H', W', 3) sRGB orthophoto or empty
     source: str = ""  # what it was read or made from (never a path)
+
+
+@dataclass
+class MvsTrainingScene(Artifact, stored_as="mvs_training_scene"):
+    """One synthetic training scene for a learned multi-view stereo network
+    (``training_data.scene``, :mod:`tasks.datasets.mvs_scenes`): V views of W x H pixels.
+
+    Frames and pixels are those of :mod:`tasks.core.geometry` (metres, world z up);
+    ``cam_from_world[i, :3]`` is view i's (3, 4) ``cam_from_world``, the last row (0, 0, 0, 1).
+    """
+
+    names: list = field(default_factory=list)  # [V] view names
+    images: np.ndarray = _empty(0, 0, 0, 3, dtype=np.uint8)  # (V, H, W, 3) uint8 sRGB
+    depth_z_m: np.ndarray = _empty(0, 0, 0, dtype=np.float32)  # (V, H, W) GT z-depth, m; NaN
+    # where nothing is hit (none: the scene is a closed room)
+    K: np.ndarray = _empty(0, 3, 3)  # (V, 3, 3) float64, our (OpenCV) convention
+    cam_from_world: np.ndarray = _empty(0, 4, 4)  # (V, 4, 4) float64, x_cam = T @ [x_world, 1]
+    near_m: np.ndarray = _empty(0, dtype=np.float32)  # (V,) 1st percentile of depth_z_m, m
+    far_m: np.ndarray = _empty(0, dtype=np.float32)  # (V,) 99.9th percentile of depth_z_m, m
+    seed: int = 0  # the training set's seed
+    index: int = 0  # the scene's index: its random draws come from (seed, index) alone
+    # objects (name, shape, size_m, center_m, yaw_deg, textureless, material), room, camera
+    # arc, materials and their texture recipes, lights; metres and degrees
+    layout: dict = field(default_factory=dict)

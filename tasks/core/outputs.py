@@ -204,3 +204,11 @@ class DepthAlignOutput:
     # the frame of its metric samples: the dataset's (depth camera) or the SfM model's (sfm)
     depth_maps: dict[str, Node]
     metrics: Node | None = None  # Metrics depth_align.*
+
+
+@dataclass(frozen=True)
+class TrainingDataOutput:
+    """``training_data``: generated training scenes for a learned multi-view stereo network."""
+
+    scenes: dict[str, Node]  # MvsTrainingScene by scene name (scene_0000, ...), in order
+    preview: Node | None = None  # ImageArtifact: contact sheet of the first scenes

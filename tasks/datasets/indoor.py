@@ -1144,14 +1144,20 @@ def plan_indoor(cfg: dict, g) -> DatasetOutput:
         exports=export_ground_truth,
         describes="built-in indoor scene" + (" with a printed marker" if cfg["marker"] else ""),
     )
-    names = [f"view_{i:03d}" for i in range(int(cfg["n_views"]))]
+    return plan_rendered_views(g, scene, int(cfg["n_views"]), "indoor scene")
+
+
+def plan_rendered_views(g, scene, n_views: int, what: str) -> DatasetOutput:
+    """The dataset of a built scene (a :class:`SceneModel` node): one ``dataset.render`` task
+    per view ``view_000`` ..., the stereo partners when the run has ``stereo``."""
+    names = [f"view_{i:03d}" for i in range(n_views)]
     renders = g.map(
         _render_task,
         {
             name: {
                 "params": {"index": i},
                 "inputs": {"scene": scene},
-                "describes": f"indoor scene view {name}",
+                "describes": f"{what} view {name}",
             }
             for i, name in enumerate(names)
         },
