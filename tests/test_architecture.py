@@ -24,6 +24,7 @@ STAGE_PACKAGES = (
     "analysis",
     "enhance",
     "synthesis",
+    "learn",  # training code (densify=mvsnet's network), not a stage
 )
 SHARED_PACKAGES = ("core", "io")
 

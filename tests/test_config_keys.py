@@ -42,6 +42,7 @@ BASES = {
     "indoor": ["+experiment=indoor", *SMALL_INDOOR, "stereo=sgbm"],
     "indoor_pmvs": ["+experiment=indoor_pmvs"],
     "indoor_dense": ["+experiment=indoor_dense"],
+    "indoor_mvsnet": ["+experiment=indoor_dense", "densify=mvsnet"],
     "indoor_delaunay": ["+experiment=indoor", *SMALL_INDOOR, "mesh=delaunay"],
     "indoor_bpa": ["+experiment=indoor", *SMALL_INDOOR, "mesh=bpa"],
     "indoor_vertex": ["+experiment=indoor", *SMALL_INDOOR, "texture=vertex"],
@@ -137,6 +138,7 @@ OPTION_BASE = {
     ("views", "default"): "indoor",
     ("densify", "planesweep"): "indoor",
     ("densify", "pmvs"): "indoor_pmvs",
+    ("densify", "mvsnet"): "indoor_mvsnet",
     ("stereo", "sgbm"): "indoor",
     ("depth_camera", "default"): "indoor",
     ("fuse", "depth"): "indoor_dense",
@@ -210,6 +212,8 @@ ALTERNATIVES = {
     "sfm.refine_intrinsics": True,
     "views.subset": 20,
     "densify.num_sources": 3,
+    "densify.num_depths": 48,  # densify=mvsnet needs a multiple of 4
+    "densify.fine_planes": 32,  # densify=mvsnet: a multiple of 4 (the default 0 is off)
     "densify.patch_size": 7,
     "evaluate.ssim_window": 9,
     "views.holdout": 2,
@@ -261,8 +265,9 @@ ALTERNATIVES = {
 TOGETHER = {"dataset.intrinsics", "depth_align.relative"}
 # Not a key ingredient by design: the data folder (its files' contents are; moving it keeps
 # every key, tests/test_e2e_data.py) and the planner's name; depth_align's model file and
-# folder of relative maps likewise (their files' contents are in the keys).
-NOT_KEYED = {"impl", "path", "dem_file", "ortho_file", "model", "relative_dir"}
+# folder of relative maps and densify=mvsnet's weights folder likewise (their files' contents
+# are in the keys).
+NOT_KEYED = {"impl", "path", "dem_file", "ortho_file", "model", "relative_dir", "weights"}
 
 
 def _compose(overrides: list[str]) -> dict:

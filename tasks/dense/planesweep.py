@@ -731,6 +731,16 @@ def _filter_task(params, depth: DepthMap, neighbours: list) -> DepthMap:
 
 def plan_planesweep(cfg: dict, g) -> DensifyOutput:
     """One depth-map task and one filter task per used reference view with sources."""
+    return plan_depth_maps(cfg, g, _depth_task)
+
+
+def plan_depth_maps(
+    cfg: dict, g, depth_task, files: dict | None = None, max_sources: int | None = None
+) -> DensifyOutput:
+    """``depth_task`` (one per used reference view with sources and a depth range; planner
+    data ``ref``, ``sources``, ``depth_min``, ``depth_max`` and the roi) and this module's
+    consistency filter of each against its sources' maps; shared by the densifiers of depth
+    maps.  ``files``: input files of every depth task; ``max_sources``: the best k only."""
     sel_node = g.stage("views").selection
     model = g.stage("sfm").model
     images = g.stage("ingest").images
@@ -738,7 +748,7 @@ def plan_planesweep(cfg: dict, g) -> DensifyOutput:
     per_view: dict[str, dict] = {}
     for i in np.flatnonzero(np.asarray(sel.used, bool)):
         name = sel.names[i]
-        srcs = source_names(sel, int(i))
+        srcs = source_names(sel, int(i))[:max_sources]
         near, far = float(sel.depth_min_m[i]), float(sel.depth_max_m[i])
         if not srcs or not (np.isfinite(near) and np.isfinite(far)):
             log.warning("densify: view %s has no source views or no depth range: skipped", name)
@@ -746,6 +756,7 @@ def plan_planesweep(cfg: dict, g) -> DensifyOutput:
         per_view[name] = {
             "params": {"ref": name, "sources": srcs, "depth_min": near, "depth_max": far},
             "inputs": {"ref": images[name], "sources": [images[s] for s in srcs], "model": model},
+            "files": files or {},
             "describes": f"view {name} with sources {', '.join(srcs)}",
         }
     if len(per_view) < 2:
@@ -753,7 +764,7 @@ def plan_planesweep(cfg: dict, g) -> DensifyOutput:
             f"densify: {len(per_view)} view(s) with source views and a depth range; "
             "at least 2 are needed (check the SfM result and views.subset)"
         )
-    depth_nodes = g.map(_depth_task, per_view, params=roi_params(sel))
+    depth_nodes = g.map(depth_task, per_view, params=roi_params(sel))
     filtered = g.map(
         _filter_task,
         {
