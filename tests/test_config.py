@@ -31,7 +31,8 @@ def hydra_ctx():
 @pytest.mark.parametrize(("group", "option"), list(_options()))
 def test_each_option_composes_and_names_its_planner(group, option):
     overrides = [f"{group}={option}"]
-    if group == "dataset" and option not in ("indoor", "outdoor", "array", "dynamic"):  # built-in
+    built_in = ("indoor", "outdoor", "array", "dynamic", "generated")
+    if group == "dataset" and option not in built_in:
         overrides.append("dataset.path=/nonexistent")
     cfg = compose(config_name="config", overrides=overrides)
     section = OmegaConf.to_container(cfg[group], resolve=True)
