@@ -148,36 +148,49 @@ def plane_homographies(
     return np.asarray(K_src, np.float64)[None] @ M @ Kr_inv[None]
 
 
-def variance_volume(
-    ref_feat: np.ndarray, src_feats: list, homographies: list, out: np.ndarray | None = None
-) -> np.ndarray:
+def _variance(ref_feat: np.ndarray, n_hyp: int, sources, warp) -> np.ndarray:
+    """(C, D, h, w) float32 variance over the views of each channel, per hypothesis, where
+    ``warp(source, d)`` gives a source's (h, w[, C]) samples of hypothesis d."""
+    C, h, w = ref_feat.shape
+    ref_hwc = np.ascontiguousarray(ref_feat.transpose(1, 2, 0))
+    s1 = np.empty((n_hyp, h, w, C), np.float32)
+    s2 = np.empty((n_hyp, h, w, C), np.float32)
+    s1[:] = ref_hwc
+    s2[:] = ref_hwc * ref_hwc
+    for src in sources:
+        for d in range(n_hyp):
+            wp = warp(src, d)
+            if wp.ndim == 2:
+                wp = wp[..., None]
+            s1[d] += wp
+            s2[d] += wp * wp
+    n = 1 + len(sources)
+    s1 /= n
+    var = s2 / n - s1 * s1
+    return np.ascontiguousarray(var.transpose(3, 0, 1, 2), dtype=np.float32)
+
+
+def _hwc(feat: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(feat.transpose(1, 2, 0))
+
+
+def variance_volume(ref_feat: np.ndarray, src_feats: list, homographies: list) -> np.ndarray:
     """(C, D, h, w) float32 variance over the views of each feature channel, per plane.
 
     ``ref_feat`` (C, h, w); ``src_feats`` [(C, hs, ws)]; ``homographies`` [(D, 3, 3)] mapping
     reference feature pixels to each source's.  Bilinear warps, zero outside a source.
     """
-    C, h, w = ref_feat.shape
-    D = homographies[0].shape[0]
-    n = 1 + len(src_feats)
-    s1 = np.empty((D, h, w, C), np.float32)
-    s2 = np.empty((D, h, w, C), np.float32)
-    ref_hwc = np.ascontiguousarray(ref_feat.transpose(1, 2, 0))
-    s1[:] = ref_hwc
-    s2[:] = ref_hwc * ref_hwc
+    _, h, w = ref_feat.shape
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-    for feat, Hs in zip(src_feats, homographies, strict=True):
-        src = np.ascontiguousarray(feat.transpose(1, 2, 0))
-        for d in range(D):
-            wp = cv2.warpPerspective(
-                src, Hs[d], (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0
-            )
-            if wp.ndim == 2:
-                wp = wp[..., None]
-            s1[d] += wp
-            s2[d] += wp * wp
-    s1 /= n
-    var = s2 / n - s1 * s1
-    return np.ascontiguousarray(var.transpose(3, 0, 1, 2), dtype=np.float32)
+    sources = [(_hwc(f), H) for f, H in zip(src_feats, homographies, strict=True)]
+
+    def warp(source, d):
+        src, Hs = source
+        return cv2.warpPerspective(
+            src, Hs[d], (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
+
+    return _variance(ref_feat, homographies[0].shape[0], sources, warp)
 
 
 def sample_coords(
@@ -237,27 +250,17 @@ def variance_volume_at(
     grid, src_from_world)]; sampling by :func:`sample_coords` (``cv2.remap``, bilinear, zero
     outside).
     """
-    C, h, w = ref_feat.shape
-    D = inverse_depths.shape[0]
-    ref_hwc = np.ascontiguousarray(ref_feat.transpose(1, 2, 0))
-    s1 = np.empty((D, h, w, C), np.float32)
-    s2 = np.empty((D, h, w, C), np.float32)
-    s1[:] = ref_hwc
-    s2[:] = ref_hwc * ref_hwc
-    for feat, K_s, pose in sources:
-        xy = sample_coords(K_ref, ref_from_world, K_s, pose, inverse_depths)
-        src = np.ascontiguousarray(feat.transpose(1, 2, 0))
-        for d in range(D):
-            wp = cv2.remap(src, xy[0, d], xy[1, d], cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_CONSTANT)  # fmt: skip
-            if wp.ndim == 2:
-                wp = wp[..., None]
-            s1[d] += wp
-            s2[d] += wp * wp
-    n = 1 + len(sources)
-    s1 /= n
-    var = s2 / n - s1 * s1
-    return np.ascontiguousarray(var.transpose(3, 0, 1, 2), dtype=np.float32)
+    prepared = [
+        (_hwc(feat), sample_coords(K_ref, ref_from_world, K_s, pose, inverse_depths))
+        for feat, K_s, pose in sources
+    ]
+
+    def warp(source, d):
+        src, xy = source
+        return cv2.remap(src, xy[0, d], xy[1, d], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT)  # fmt: skip
+
+    return _variance(ref_feat, inverse_depths.shape[0], prepared, warp)
 
 
 def softmax_planes(logits: np.ndarray) -> np.ndarray:

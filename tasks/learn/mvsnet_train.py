@@ -469,12 +469,15 @@ def export_onnx(params: dict, folder, record: dict) -> dict:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
 
-    def conv_nodes(x, name, p, stride, ndim, inits, nodes):
-        k = p["w"].shape[-1]
+    def weights(name, p, inits):
         inits += [
             numpy_helper.from_array(np.asarray(p["w"], np.float32), f"{name}.w"),
             numpy_helper.from_array(np.asarray(p["b"], np.float32), f"{name}.b"),
         ]
+
+    def conv_nodes(x, name, p, stride, ndim, inits, nodes):
+        k = p["w"].shape[-1]
+        weights(name, p, inits)
         nodes.append(
             helper.make_node(
                 "Conv",
@@ -531,10 +534,7 @@ def export_onnx(params: dict, folder, record: dict) -> dict:
     for name, _ci, _co, _k, s, relu, skip in net.REGULARISER:
         p = params[name]
         if name.startswith("u"):
-            inits += [
-                numpy_helper.from_array(np.asarray(p["w"], np.float32), f"{name}.w"),
-                numpy_helper.from_array(np.asarray(p["b"], np.float32), f"{name}.b"),
-            ]
+            weights(name, p, inits)
             nodes.append(
                 helper.make_node(
                     "ConvTranspose",
