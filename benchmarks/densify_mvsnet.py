@@ -16,8 +16,11 @@ Runs, as a user does, ``python -m pipeline`` with each densifier on
   (no ground-truth surface: the points inside the README box and the median distance of the
   network's cloud to the plane sweep's).
 
-Both densifiers compute in the benchmark's own cache (``--out``/cache), one after the other
-on the same machine; a second call reuses what the first computed (and its task times).
+Three rows per scene: the plane sweep, ``densify=mvsnet`` as it runs by default (the network,
+then the photometric refinement where NCC supports it) and the network alone
+(``densify.refine_iterations=0``).  All compute in the benchmark's own cache
+(``--out``/cache), one after the other on the same machine; a second call reuses what the
+first computed (and its task times).
 
 Prints one table: depth AbsRel, F-score at ``dense.tau_m`` (5 mm), median accuracy, the
 completeness of the textureless object (indoor: the block; generated: the textureless
@@ -42,15 +45,21 @@ RUNS = {
     "generated": ["+experiment=generated_dense"],
     "temple": ["+experiment=temple_known_poses"],
 }
+# the rows: densify options per method, and the task whose time is a depth map's
+METHODS = {
+    "planesweep": ["densify=planesweep"],
+    "mvsnet": ["densify=mvsnet"],  # the network, then the photometric refinement
+    "mvsnet, network only": ["densify=mvsnet", "densify.refine_iterations=0"],
+}
 DEPTH_TASK = {"planesweep": "densify.depth", "mvsnet": "densify.mvsnet"}
 
 
 def run(scene: str, method: str, out: Path) -> dict:
-    run_dir = out / f"{scene}_{method}"
+    run_dir = out / f"{scene}_{method.replace(', ', '_').replace(' ', '_')}"
     run_pipeline(
         [
             *RUNS[scene],
-            f"densify={method}",
+            *METHODS[method],
             f"hydra.run.dir={run_dir}",
             f"cache.root={out / 'cache'}",
         ]
@@ -58,7 +67,8 @@ def run(scene: str, method: str, out: Path) -> dict:
     metrics = json.loads((run_dir / "metrics.json").read_text())
     manifest = json.loads((run_dir / "run.json").read_text())
     # compute_seconds: also of a result cached by an earlier run of this benchmark
-    secs = [t["compute_seconds"] for t in manifest["tasks"] if t["task"] == DEPTH_TASK[method]]
+    task = DEPTH_TASK[method.split(",")[0]]
+    secs = [t["compute_seconds"] for t in manifest["tasks"] if t["task"] == task]
     textureless = [
         metrics[k]
         for k in metrics
@@ -123,11 +133,13 @@ def main() -> None:
     a = ap.parse_args()
     rows = []
     for scene in a.only or list(RUNS):
-        res = {m: run(scene, m, a.out) for m in ("planesweep", "mvsnet")}
+        res = {m: run(scene, m, a.out) for m in METHODS}
         if scene == "temple":
-            res["mvsnet"]["to_ps_mm"] = cloud_distance_mm(
-                res["mvsnet"]["dir"] / "dense.ply", res["planesweep"]["dir"] / "dense.ply"
-            )
+            for m in METHODS:
+                if m != "planesweep":
+                    res[m]["to_ps_mm"] = cloud_distance_mm(
+                        res[m]["dir"] / "dense.ply", res["planesweep"]["dir"] / "dense.ply"
+                    )
         for m, r in res.items():
             rows.append((scene, m, r))
     print()

@@ -62,24 +62,39 @@ def render_scenes(n: int, seed: int, cache: str | None, run_dir: Path) -> list:
     return [store.read(k) for k in keys]
 
 
-def plot_loss(history: list, path: Path, prior: list | None = None) -> None:
-    """The loss curve; ``prior``: the log of the run these weights started from, drawn first
-    (its steps before this run's)."""
+def prior_logs(init: dict | None) -> list[list]:
+    """The logs of the runs these weights started from, oldest first (a chain of
+    ``initialised_from`` records)."""
+    logs: list[list] = []
+    while init:
+        logs.insert(0, init.get("log") or [])
+        init = init.get("initialised_from")
+    return logs
+
+
+def plot_loss(history: list, path: Path, priors: list | None = None) -> None:
+    """The loss curve; ``priors``: the logs of the runs these weights started from, oldest
+    first (:func:`prior_logs`), drawn before this run's, a dashed line where each run began."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    prior = prior or []
-    offset = prior[-1]["step"] if prior else 0
-    rows = prior + [{**h, "step": h["step"] + offset} for h in history]
+    rows, starts, offset = [], [], 0
+    for log_ in [*(priors or []), history]:
+        if rows:
+            starts.append(offset)
+        rows += [{**h, "step": h["step"] + offset} for h in log_]
+        offset = rows[-1]["step"] if rows else 0
     steps = [h["step"] for h in rows]
     fig, ax = plt.subplots(figsize=(6.4, 3.4), dpi=110)
     ax.plot(steps, [h["loss_coarse"] for h in rows], label="1/4 resolution (soft argmin)")
     ax.plot(steps, [h["loss_refined"] for h in rows], label="refined, full resolution")
-    if prior:
-        ax.axvline(offset, color="grey", lw=0.8, ls="--")
-        ax.text(offset, ax.get_ylim()[1], " second-pass samples from here", va="top", fontsize=8)
+    for x in starts:
+        ax.axvline(x, color="grey", lw=0.8, ls="--")
+    if starts:
+        top = ax.get_ylim()[1]
+        ax.text(starts[0], top, " a new run from the last weights", va="top", fontsize=8)
     ax.set_xlabel("step (one view set each)")
     ax.set_ylabel("mean |plane index error|")
     ax.set_yscale("log")
@@ -110,6 +125,12 @@ def main(argv=None) -> None:
         default=mt.DEFAULT_TRAIN["fine_fraction"],
         help="share of second-pass samples (a band around a first estimate)",
     )
+    ap.add_argument(
+        "--view-range-fraction",
+        type=float,
+        default=mt.DEFAULT_TRAIN["view_range_fraction"],
+        help="share of samples with planes over the whole view's depth range (as at inference)",
+    )
     ap.add_argument("--save-every", type=int, default=10, help="export every N logged steps")
     ap.add_argument("--log-every", type=int, default=mt.DEFAULT_TRAIN["log_every"])
     a = ap.parse_args(argv)
@@ -128,6 +149,7 @@ def main(argv=None) -> None:
         "num_depths": a.num_depths,
         "log_every": a.log_every,
         "fine_fraction": a.fine_fraction,
+        "view_range_fraction": a.view_range_fraction,
     }
     full_cfg = {**mt.DEFAULT_TRAIN, **cfg}
     import jax
@@ -161,13 +183,15 @@ def main(argv=None) -> None:
             }
             mt.export_onnx(jax.tree_util.tree_map(lambda x: x.__array__(), params), a.out, rec)
             plot_loss(
-                history, a.out / "mvsnet_loss.png", record.get("initialised_from", {}).get("log")
+                history, a.out / "mvsnet_loss.png", prior_logs(record.get("initialised_from"))
             )
 
     init = mt.params_from_onnx(a.init) if a.init else None
     if a.init:
         prior = json.loads((a.init / "mvsnet_training.json").read_text())
-        record["initialised_from"] = {k: prior.get(k) for k in ("command", "steps_done")}
+        record["initialised_from"] = {
+            k: prior.get(k) for k in ("command", "steps_done", "initialised_from") if k in prior
+        }
         record["initialised_from"]["log"] = prior.get("log", [])
     params, history_all = mt.train(scenes, cfg, params=init, on_log=save)
     seconds = time.perf_counter() - t_train
@@ -183,7 +207,7 @@ def main(argv=None) -> None:
         plot_loss(
             history_all,
             a.out / "mvsnet_loss.png",
-            record.get("initialised_from", {}).get("log"),
+            prior_logs(record.get("initialised_from")),
         )
     print(
         f"trained {rec['steps_done']} steps in {seconds / 60:.1f} min; final loss "

@@ -11,11 +11,24 @@ scene).  The files' contents enter the keys, not their path.
 Writes, per used reference view ``<name>``, like the plane sweep:
 
 * ``densify.mvsnet[<name>]``: a :class:`~tasks.core.artifacts.DepthMap` (z-depth in model units,
-  NaN where unknown or below ``min_confidence``), the network's confidence (probability mass
-  within two planes of its soft argmin) and normals from the depth map's gradients;
+  NaN where unknown or below ``min_network_confidence``), the network's confidence
+  (probability mass within two planes of its soft argmin) and normals from the depth map's
+  gradients;
 * ``densify.filter[<name>]``: the same after the plane sweep's geometric-consistency filter
   (the same task, :func:`tasks.dense.planesweep.consistency_filter`, with the same values),
   the input of ``fuse``.
+
+Then, as R-MVSNet (Yao et al. 2019) refines its network's depth photometrically, the plane
+sweep's refinement (:func:`tasks.dense.planesweep.refine_depth_map`: propagation of local
+planes and a shrinking local search on the NCC of the source views, ``refine_iterations``
+from ``+- refine_step`` network planes) starts from the network's depth instead of the
+sweep's winners.  The refined depth is kept where it is photometrically supported (NCC at
+least ``min_ncc`` in a window of grey std at least ``min_texture_std``); elsewhere the
+network's depth stays: in textureless parts NCC says nothing, and that is where the network's
+learned prior is what the plane sweep lacks.  The network gives the depth to 1/4-resolution
+features (median error about 2 % of the depth on the indoor scene); the refinement gives it
+the sub-pixel precision of full-resolution matching (``refine_iterations=0``: the network's
+depth as it is; README, benchmarks/densify_mvsnet.py).
 
 The network and its inference: :mod:`tasks.core.mvsnet` (onnxruntime, one intra-op thread per
 task: the engine runs the views in parallel, and one thread makes a result bit-identical
@@ -36,9 +49,11 @@ from tasks.core import mvsnet as net
 from tasks.core.artifacts import DepthMap, ImageArtifact, InputError, SparseModel
 from tasks.core.outputs import DensifyOutput
 from tasks.dense.planesweep import (
+    REFINE_READS,
     _inside_roi,
     normals_from_inverse_depth,
     plan_depth_maps,
+    refine_depth_map,
     view_inputs,
 )
 
@@ -52,6 +67,17 @@ DEFAULT_PARAMS: dict = {
     "fine_span": 8.0,  # ... spanning this many first-pass planes
     "max_sources": 4,  # the views stage's best source views used, at most
     "min_network_confidence": 0.3,  # network confidence below this: no depth
+    # --- photometric refinement of the network's depth (densify=planesweep's, from the
+    # network's depth instead of the sweep's; 0 iterations: the network's depth as it is) ---
+    "refine_iterations": 6,
+    "refine_window": 7,  # NCC window, pixels (odd)
+    "propagation_distances": [1, 4, 16],
+    "gradient_window": 5,
+    "refine_step": 2.0,  # first +-h in network planes (inverse depth); halves per iteration
+    "refine_min_step": 0.125,
+    "best_k": 2,  # NCC = mean of the best_k sources'
+    "min_ncc": 0.5,  # refined depth kept where its NCC reaches this and the window has
+    "min_texture_std": 0.004,  # ... this grey std (0..1); elsewhere the network's depth
     # --- geometric consistency filter (densify=planesweep's task and values) -------------
     "min_consistent": 1,  # views (besides the reference) that must agree
     "max_reproj_px": 1.0,  # forward-backward reprojection error, pixels
@@ -61,7 +87,7 @@ DEFAULT_PARAMS: dict = {
     "export_views": 3,  # colour images of depth / confidence of this many views in depth/
 }
 
-VERSION = "1"
+VERSION = "2"  # 2: photometric refinement
 PARTS = ("features", "regulariser", "refine")
 
 # ``weights`` names input files, whose contents enter the keys (not the path, as for
@@ -103,7 +129,14 @@ def _load(files: dict) -> net.MvsnetModel:
 @task(
     "densify.mvsnet",
     version=VERSION,
-    reads=("num_depths", "fine_planes", "fine_span", "max_sources", "min_network_confidence"),
+    reads=(
+        "num_depths",
+        "fine_planes",
+        "fine_span",
+        "max_sources",
+        "min_network_confidence",
+        *REFINE_READS,
+    ),
 )
 def _depth_task(
     params,
@@ -130,6 +163,17 @@ def _depth_task(
         fine_planes=int(params["fine_planes"]), fine_span=float(params["fine_span"]),
     )  # fmt: skip
     bad = ~np.isfinite(depth) | (conf < float(params["min_network_confidence"]))
+    if int(params["refine_iterations"]) > 0:
+        if progress:
+            progress("photometric refinement")
+        step = (1.0 / near - 1.0 / far) / (D - 1)
+        refined, ncc, texture = refine_depth_map(
+            rgb, K, pose, srcs, np.where(bad, np.nan, depth), near, far, step, params
+        )
+        trust = (ncc >= float(params["min_ncc"])) & (texture >= float(params["min_texture_std"]))
+        trust &= np.isfinite(refined)
+        depth = np.where(trust, refined, depth)
+        bad &= ~trust
     if "roi_from_model" in params:
         roi = (
             np.asarray(params["roi_from_model"], np.float64),

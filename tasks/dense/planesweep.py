@@ -443,6 +443,67 @@ def refine(
     return rho, cost, gu, gv
 
 
+# the values :func:`refine_depth_map` reads and what the result is trusted by (a task that
+# refines another method's depth reads them all)
+REFINE_READS = (
+    "refine_iterations",
+    "refine_window",
+    "propagation_distances",
+    "gradient_window",
+    "refine_step",
+    "refine_min_step",
+    "best_k",
+    "min_ncc",
+    "min_texture_std",
+)
+
+
+def refine_depth_map(
+    ref_rgb: np.ndarray,
+    K_ref: np.ndarray,
+    pose_ref: np.ndarray,
+    sources: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    depth_z: np.ndarray,
+    near: float,
+    far: float,
+    step: float,
+    params,
+    progress: Progress = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """This module's photometric refinement (:func:`refine`) of a depth map from elsewhere
+    (a learned network's), instead of the sweep's winners.
+
+    ``depth_z`` (H, W) z-depth, NaN unknown (started from the median of the known ones);
+    ``step``: the first ``+- h`` in inverse depth (the other method's plane spacing), halved per
+    iteration down to ``refine_min_step`` of it.  ``params``: ``refine_iterations``,
+    ``refine_window``, ``propagation_distances``, ``gradient_window``, ``refine_step``,
+    ``refine_min_step`` and ``best_k``, as in :data:`DEFAULT_PARAMS`.  Returns ``(depth_z
+    (H, W) float32, ncc (H, W) float32: the best_k mean NCC of the result, texture_std (H, W):
+    the reference window's grey standard deviation)``: what to trust is the caller's choice.
+    """
+    if not sources:
+        raise InputError("refinement: no source views")
+    if int(params["refine_window"]) % 2 != 1:
+        raise ValueError("window sizes must be odd")
+    gray_ref = to_gray(ref_rgb)
+    pose_ref = np.asarray(pose_ref, np.float64)
+    pairs = [
+        _Pair(K_ref, pose_ref, K_s, np.asarray(pose_s, np.float64), to_gray(rgb_s))
+        for rgb_s, K_s, pose_s in sources
+    ]
+    refs = _RefStats(gray_ref, int(params["refine_window"]))
+    known = np.isfinite(depth_z) & (depth_z > 0)
+    start = np.median(1.0 / depth_z[known]) if known.any() else 2.0 / (near + far)
+    rho0 = np.full(depth_z.shape, start)
+    rho0[known] = 1.0 / depth_z[known]
+    rho, cost, _, _ = refine(refs, pairs, rho0, 1 / far, 1 / near, float(step), params, progress)
+    return (
+        (1.0 / rho).astype(np.float32),
+        (1.0 - cost).astype(np.float32),
+        np.sqrt(refs.var).astype(np.float32),
+    )
+
+
 def normals_from_inverse_depth(
     K: np.ndarray, rho: np.ndarray, gu: np.ndarray, gv: np.ndarray
 ) -> np.ndarray:
@@ -669,20 +730,7 @@ def view_inputs(model: SparseModel, image: ImageArtifact):
 @task(
     "densify.depth",
     version=VERSION["depth"],
-    reads=(
-        "num_depths",
-        "window",
-        "best_k",
-        "temperature",
-        "min_texture_std",
-        "refine_iterations",
-        "refine_window",
-        "propagation_distances",
-        "gradient_window",
-        "refine_step",
-        "refine_min_step",
-        "min_ncc",
-    ),
+    reads=("num_depths", "window", "temperature", *REFINE_READS),
 )
 def _depth_task(
     params, ref: ImageArtifact, sources: list, model: SparseModel, progress=None

@@ -54,6 +54,8 @@ DEFAULT_TRAIN: dict = {
     "fine_fraction": 0.0,  # share of samples for the second pass (a band around an estimate)
     "fine_planes": 32,
     "fine_span": 8.0,  # first-pass planes the second pass spans
+    "view_range_fraction": 0.0,  # share of samples whose planes span the whole view's depth
+    # range (as at inference, where the views stage gives one range per view) instead of the crop's
     "log_every": 25,
 }
 
@@ -322,7 +324,11 @@ def make_sample(scene, ref: int, rng: np.random.Generator, cfg: dict) -> dict | 
     ok = np.isfinite(depth) & (depth > 0)
     if ok.mean() < 0.5:
         return None
-    lo, hi = np.percentile(depth[ok], [1, 99])
+    if rng.random() < float(cfg.get("view_range_fraction", 0.0)):
+        whole = scene.depth_z_m[ref]
+        lo, hi = np.percentile(whole[np.isfinite(whole) & (whole > 0)], [1, 99])
+    else:
+        lo, hi = np.percentile(depth[ok], [1, 99])
     near = float(lo) * float(rng.uniform(0.8, 1.0))
     far = float(hi) * float(rng.uniform(1.0, 1.25))
     order = sorted((abs(v - ref), v) for v in range(V) if v != ref)

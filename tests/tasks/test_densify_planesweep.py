@@ -467,7 +467,8 @@ def test_rerun_after_a_kill_computes_only_the_missing_depth_maps(tmp_path):
     cache = tmp_path / "cache"
     common = [*SMALL, f"cache.root={cache}", "cluster.workers=1"]
     # first fill the cache up to the depth maps' inputs (SfM), so the kill lands in densify
-    cli(*UPSTREAM, f"cache.root={cache}", f"hydra.run.dir={tmp_path / 'warm'}")
+    cli(*UPSTREAM, "~views", "~densify", "~fuse", f"cache.root={cache}",
+        f"hydra.run.dir={tmp_path / 'warm'}")  # fmt: skip
     done = kill_after(
         *common, f"hydra.run.dir={tmp_path / 'killed'}", marker="done densify.depth[", count=2
     )

@@ -148,11 +148,15 @@ def test_fine_hypotheses_span_the_band_around_the_estimate():
 K_PLANE = np.array([[300.0, 0.0, 159.5], [0.0, 300.0, 119.5], [0.0, 0.0, 1.0]])
 
 
-def _plane_views(z: float = 1.0, n: int = 3, baseline: float = 0.05):
-    """A textured fronto-parallel plane at depth z, seen by n cameras along x (320 x 240)."""
+def _plane_views(z: float = 1.0, n: int = 3, baseline: float = 0.05, flat=None):
+    """A textured fronto-parallel plane at depth z, seen by n cameras along x (320 x 240);
+    ``flat``: (rows, columns) slices of the plane's texture (the first view's pixels) painted
+    one grey, a textureless patch."""
     W, H = 320, 240
     margin = 60
     tex = _texture(H, W + margin, seed=3)
+    if flat is not None:
+        tex[flat] = 128
     views = []
     for i in range(n):
         tx = -baseline * i  # camera i at x = baseline * i (cam_from_world t = -C)
@@ -207,39 +211,62 @@ def test_shipped_weights_recover_a_textured_plane():
     assert absrel < 0.04, absrel  # measured 0.025 (the plane sweep's is below 0.005)
 
 
-def test_densify_task_writes_a_depth_map_in_the_model_frame():
+def _plane_task(views, **values):
     from tasks.dense import mvsnet as dm
 
-    views = _plane_views(z=1.0)
-    names = [f"v{i}" for i in range(3)]
+    names = [f"v{i}" for i in range(len(views))]
     imgs = [
         ImageArtifact(name=n, source="render", ok=True, rgb=v[0])
         for n, v in zip(names, views, strict=True)
     ]
     model = SparseModel(
         names=names,
-        width=[320] * 3,
-        height=[240] * 3,
-        K=np.stack([K_PLANE] * 3),
-        dist=np.zeros((3, 4)),
+        width=[320] * len(views),
+        height=[240] * len(views),
+        K=np.stack([K_PLANE] * len(views)),
+        dist=np.zeros((len(views), 4)),
         cam_from_world=np.stack([v[2] for v in views]),
-        registered=np.ones(3, bool),
+        registered=np.ones(len(views), bool),
         metric=True,
     )
-    # what a run passes: the option's values and the planner's data for this view
     params = {
-        **defaults(dm.MvsnetDensifyConfig),
+        **defaults(dm.MvsnetDensifyConfig, **values),
         "ref": "v0",
-        "sources": ["v1", "v2"],
+        "sources": names[1:],
         "depth_min": 0.6,
         "depth_max": 2.0,
     }
-    out = dm._depth_task(params, imgs[0], imgs[1:], model, **dm.weight_files(None))
+    return dm._depth_task(params, imgs[0], imgs[1:], model, **dm.weight_files(None))
+
+
+def test_densify_task_writes_a_depth_map_in_the_model_frame():
+    out = _plane_task(_plane_views(z=1.0))  # a run's values and the planner's data
     assert isinstance(out, DepthMap) and out.method == "mvsnet" and out.units == "m"
     assert out.depth_z_m.shape == (240, 320) and out.sources == ["v1", "v2"]
     inner = out.depth_z_m[16:-16, 16:-48]
     assert np.isfinite(inner).mean() > 0.8
-    assert np.nanmedian(np.abs(inner - 1.0)) < 0.04  # measured 0.025
+    assert np.nanmedian(np.abs(inner - 1.0)) < 0.003  # measured 0.0005
+
+
+def test_photometric_refinement_sharpens_texture_and_keeps_the_networks_flat_depth():
+    """On a textured plane the refinement brings the network's depth (error 2.5 %) to the
+    plane sweep's precision; in a textureless patch, where NCC says nothing, the network's
+    depth stays (the plane sweep has none there)."""
+    rows, cols = slice(80, 160), slice(100, 180)
+    views = _plane_views(z=1.0, flat=(rows, cols))
+    raw = _plane_task(views, refine_iterations=0).depth_z_m
+    refined = _plane_task(views).depth_z_m
+    textured = np.zeros((240, 320), bool)
+    textured[16:-16, 16:-48] = True
+    textured[70:170, 90:190] = False
+    err = lambda d, m: float(np.nanmedian(np.abs(d[m] - 1.0)))  # noqa: E731
+    print(f"\ntextured: network {err(raw, textured):.4f}, refined {err(refined, textured):.4f}")
+    assert err(raw, textured) > 0.01  # measured 0.025
+    assert err(refined, textured) < 0.003
+    inner = np.zeros((240, 320), bool)
+    inner[rows.start + 10 : rows.stop - 10, cols.start + 10 : cols.stop - 10] = True
+    assert np.isfinite(raw[inner]).mean() > 0.9
+    np.testing.assert_array_equal(refined[inner], raw[inner])
 
 
 @pytest.mark.slow
