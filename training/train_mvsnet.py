@@ -90,16 +90,15 @@ def plot_loss(history: list, path: Path, priors: list | None = None) -> None:
     fig, ax = plt.subplots(figsize=(6.4, 3.4), dpi=110)
     ax.plot(steps, [h["loss_coarse"] for h in rows], label="1/4 resolution (soft argmin)")
     ax.plot(steps, [h["loss_refined"] for h in rows], label="refined, full resolution")
-    for x in starts:
+    top = ax.get_ylim()[1]
+    for i, x in enumerate(starts):
         ax.axvline(x, color="grey", lw=0.8, ls="--")
-    if starts:
-        top = ax.get_ylim()[1]
-        ax.text(starts[0], top, " a new run from the last weights", va="top", fontsize=8)
+        ax.text(x, top, f" run {i + 2} from run {i + 1}'s weights", va="top", fontsize=8)
     ax.set_xlabel("step (one view set each)")
     ax.set_ylabel("mean |plane index error|")
     ax.set_yscale("log")
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(loc="lower left")
     ax.set_title("densify=mvsnet training loss (running mean of 25 steps)")
     fig.tight_layout()
     fig.savefig(path)

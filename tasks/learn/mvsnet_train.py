@@ -17,8 +17,10 @@ maps (the same sampling as OpenCV's ``warpPerspective`` used at inference, zero 
 kernel 2 and stride 2) and the ONNX graphs (``onnx.helper``).  A training sample is a crop of a
 reference view (``crop`` pixels) with its nearest views on the camera arc as sources, each
 source cropped to the region the reference crop sees (so the features are not computed for
-pixels no plane reaches); the depth range is the crop's true 1st to 99th percentile widened at
-random, as a views stage's SfM range is wider than the truth.  A share ``fine_fraction`` of
+pixels no plane reaches); the depth range is the crop's true 1st to 99th percentile, or for a
+share ``view_range_fraction`` of the samples the whole view's (as at inference, where the
+views stage gives one range per view), widened at random, as a views stage's SfM range is
+wider than the truth.  A share ``fine_fraction`` of
 the samples is for the second pass instead: per-pixel hypotheses in a band around a first
 estimate (the truth plus a smooth error of about a plane;
 :func:`tasks.core.mvsnet.fine_hypotheses`).
