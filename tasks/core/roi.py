@@ -86,6 +86,18 @@ def roi_params(sel: ViewSelection) -> dict:
     }
 
 
+def roi_from_params(params) -> tuple | None:
+    """The roi of a dense task's params (:func:`roi_params`) as ``(roi_from_model (3, 4),
+    lo (3,), hi (3,))`` float64 arrays, or None when the params hold none."""
+    if "roi_from_model" not in params:
+        return None
+    return (
+        np.asarray(params["roi_from_model"], np.float64),
+        np.asarray(params["roi_min"], np.float64),
+        np.asarray(params["roi_max"], np.float64),
+    )
+
+
 MIN_AXIS_SPREAD_DEG = 15.0  # median angle between two optical axes, for them to converge
 
 

@@ -122,7 +122,7 @@ from tasks.core.multibaseline import (
     nearest_per_side,
 )
 from tasks.core.outputs import DensifyOutput
-from tasks.core.roi import roi_params
+from tasks.core.roi import roi_from_params, roi_params
 from tasks.dense.planesweep import export_depth_images, normals_from_inverse_depth, view_inputs
 from tasks.dense.stereo import disparity_metrics
 
@@ -431,13 +431,7 @@ def _depth_task(
         float(params["grid_step"]),
         params,
     )
-    roi = None
-    if "roi_from_model" in params:
-        roi = (
-            np.asarray(params["roi_from_model"], np.float64),
-            np.asarray(params["roi_min"], np.float64),
-            np.asarray(params["roi_max"], np.float64),
-        )
+    roi = roi_from_params(params)
     depth, conf, normals = multibaseline_depth(
         rgb,
         K,

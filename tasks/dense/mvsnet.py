@@ -48,6 +48,7 @@ from pipeline.taskdef import schema, task
 from tasks.core import mvsnet as net
 from tasks.core.artifacts import DepthMap, ImageArtifact, InputError, SparseModel
 from tasks.core.outputs import DensifyOutput
+from tasks.core.roi import roi_from_params
 from tasks.dense.planesweep import (
     REFINE_READS,
     _inside_roi,
@@ -174,12 +175,8 @@ def _depth_task(
         trust &= np.isfinite(refined)
         depth = np.where(trust, refined, depth)
         bad &= ~trust
-    if "roi_from_model" in params:
-        roi = (
-            np.asarray(params["roi_from_model"], np.float64),
-            np.asarray(params["roi_min"], np.float64),
-            np.asarray(params["roi_max"], np.float64),
-        )
+    roi = roi_from_params(params)
+    if roi is not None:
         bad |= ~_inside_roi(depth, K, pose, roi)
     rho = np.where(np.isfinite(depth), 1.0 / np.where(depth > 0, depth, np.nan), np.nan)
     rho_f = np.where(np.isfinite(rho), rho, np.nanmedian(rho) if np.isfinite(rho).any() else 1.0)

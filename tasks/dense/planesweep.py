@@ -71,7 +71,7 @@ from tasks.core.artifacts import DepthMap, ImageArtifact, InputError, SparseMode
 from tasks.core.geometry import backproject_map
 from tasks.core.image import colourise, to_gray, undistort_rgb
 from tasks.core.outputs import DensifyOutput
-from tasks.core.roi import points_in_box, roi_params
+from tasks.core.roi import points_in_box, roi_from_params, roi_params
 from tasks.core.selection import source_names
 
 log = logging.getLogger(__name__)
@@ -259,6 +259,14 @@ class _Pair:
         invalid = np.isnan(warped)
         np.copyto(warped, 0.0, where=invalid)
         return warped, ~invalid
+
+
+def _pairs(K_ref, pose_ref: np.ndarray, sources) -> list[_Pair]:
+    """A :class:`_Pair` per source ``(rgb, K, cam_from_world)`` of the reference camera."""
+    return [
+        _Pair(K_ref, pose_ref, K_s, np.asarray(pose_s, np.float64), to_gray(rgb_s))
+        for rgb_s, K_s, pose_s in sources
+    ]
 
 
 # ------------------------------------------------------------------------------------------
@@ -487,10 +495,7 @@ def refine_depth_map(
         raise ValueError("window sizes must be odd")
     gray_ref = to_gray(ref_rgb)
     pose_ref = np.asarray(pose_ref, np.float64)
-    pairs = [
-        _Pair(K_ref, pose_ref, K_s, np.asarray(pose_s, np.float64), to_gray(rgb_s))
-        for rgb_s, K_s, pose_s in sources
-    ]
+    pairs = _pairs(K_ref, pose_ref, sources)
     refs = _RefStats(gray_ref, int(params["refine_window"]))
     known = np.isfinite(depth_z) & (depth_z > 0)
     start = np.median(1.0 / depth_z[known]) if known.any() else 2.0 / (near + far)
@@ -554,10 +559,7 @@ def compute_depth_map(
     gray_ref = to_gray(ref_rgb)
     h, w = gray_ref.shape
     pose_ref = np.asarray(pose_ref, np.float64)
-    pairs = [
-        _Pair(K_ref, pose_ref, K_s, np.asarray(pose_s, np.float64), to_gray(rgb_s))
-        for rgb_s, K_s, pose_s in sources
-    ]
+    pairs = _pairs(K_ref, pose_ref, sources)
     rho = inverse_depth_hypotheses(float(near), float(far), int(p["num_depths"]))
     ref = _RefStats(gray_ref, int(p["window"]))
     volume = plane_sweep(ref, pairs, rho, int(p["best_k"]), progress)
@@ -739,13 +741,7 @@ def _depth_task(
     ``depth_min`` / ``depth_max`` (the view's z range) and the selection's roi, if any."""
     rgb, K, pose = view_inputs(model, ref)
     srcs = [view_inputs(model, im) for im in sources]
-    roi = None
-    if "roi_from_model" in params:
-        roi = (
-            np.asarray(params["roi_from_model"], np.float64),
-            np.asarray(params["roi_min"], np.float64),
-            np.asarray(params["roi_max"], np.float64),
-        )
+    roi = roi_from_params(params)
     depth, conf, normals = compute_depth_map(
         rgb, K, pose, srcs, params["depth_min"], params["depth_max"], params, roi, progress
     )

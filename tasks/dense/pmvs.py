@@ -98,7 +98,7 @@ from tasks.core.artifacts import (
 from tasks.core.geometry import camera_center
 from tasks.core.image import to_gray, undistort_rgb
 from tasks.core.outputs import DensifyOutput
-from tasks.core.roi import roi_params
+from tasks.core.roi import roi_from_params, roi_params
 from tasks.core.selection import source_names
 from tasks.core.view_selection import select_views
 from tasks.io.ply import write_ply
@@ -982,16 +982,6 @@ PmvsDensifyConfig = schema("PmvsDensifyConfig", "tasks.dense.pmvs:plan_pmvs", DE
 CONFIGS = {("densify", "pmvs"): PmvsDensifyConfig}
 
 
-def _roi_from_params(params):
-    if "roi_from_model" not in params:
-        return None
-    return (
-        np.asarray(params["roi_from_model"], np.float64),
-        np.asarray(params["roi_min"], np.float64),
-        np.asarray(params["roi_max"], np.float64),
-    )
-
-
 @task(
     "densify.patches",
     version=VERSION["patches"],
@@ -1046,7 +1036,7 @@ def _patches_task(
     if p["use_matches"]:
         mseeds = matched_seeds(model, rv, svs, feats, matches, float(p["max_epipolar_px"]))
     seeds = seed_points(rv, svs, sfm_xyz, mseeds, p)
-    res = densify_view(rv, svs, seeds, p, _roi_from_params(params), progress)
+    res = densify_view(rv, svs, seeds, p, roi_from_params(params), progress)
     log.info("densify.patches[%s]: %s", rv.name, res["stats"])
     return cloud_from_view(res, rv, svs, model)
 
@@ -1069,7 +1059,7 @@ def _patches_task(
 )
 def _pmvs_task(params, patches: list, model: SparseModel) -> PointCloud:
     """The merged, globally filtered cloud; planner data: the selection's roi, if any."""
-    return merge_and_filter(patches, model, params, _roi_from_params(params))
+    return merge_and_filter(patches, model, params, roi_from_params(params))
 
 
 @task("densify.views", version=VERSION["views"])

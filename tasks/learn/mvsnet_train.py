@@ -173,13 +173,20 @@ def _up2(x, p):
     return y + p["b"].reshape(1, -1, 1, 1, 1)
 
 
-def features(params, x):
-    """(N, 3, H, W) -> (N, C, H / 4, W / 4), unit length per pixel."""
+def _conv2d_stack(params, x, layers):
+    """The 2D convolutions of ``layers`` (:data:`tasks.core.mvsnet.FEATURE_LAYERS` rows) in turn."""
     _, jnp = _jax()
-    for name, _ci, _co, _k, s, relu in net.FEATURE_LAYERS:
+    for name, _ci, _co, _k, s, relu in layers:
         x = _conv(x, params[name], s, 2)
         if relu:
             x = jnp.maximum(x, 0.0)
+    return x
+
+
+def features(params, x):
+    """(N, 3, H, W) -> (N, C, H / 4, W / 4), unit length per pixel."""
+    _, jnp = _jax()
+    x = _conv2d_stack(params, x, net.FEATURE_LAYERS)
     return x / jnp.sqrt(jnp.sum(x * x, axis=1, keepdims=True) + net.FEATURE_EPS)
 
 
@@ -200,12 +207,7 @@ def regularise(params, var):
 
 def refine(params, x):
     """(N, 4, H, W) [image, coarse index / D] -> (N, H, W) residual index."""
-    _, jnp = _jax()
-    for name, _ci, _co, _k, s, relu in net.REFINE_LAYERS:
-        x = _conv(x, params[name], s, 2)
-        if relu:
-            x = jnp.maximum(x, 0.0)
-    return x[:, 0]
+    return _conv2d_stack(params, x, net.REFINE_LAYERS)[:, 0]
 
 
 def bilinear(feat, xs, ys):
