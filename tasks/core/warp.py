@@ -114,17 +114,23 @@ def forward_warp_depth(
     Kd = np.asarray(K_dst, np.float64)
     ax, ay, az = _pixel_map(Kd @ R @ np.linalg.inv(K_src), ws, hs)
     b = (Kd @ t).astype(np.float32)
-    with np.errstate(invalid="ignore"):
-        idx = np.flatnonzero((z > 0) & (z < np.inf))  # NaN compares False
-    zf = z.reshape(-1)[idx]
-    pz = zf * az.reshape(-1)[idx] + b[2]
-    front = np.flatnonzero(pz > 1e-6)
-    zf, pz, idx = zf[front], pz[front], idx[front]
-    inv = 1.0 / pz
-    u = (zf * ax.reshape(-1)[idx] + b[0]) * inv
-    v = (zf * ay.reshape(-1)[idx] + b[1]) * inv
-    inside = (u > -1.0) & (u < width) & (v > -1.0) & (v < height)
-    u, v, pz = u[inside], v[inside], pz[inside]
+    # over the whole grid (NaN depth stays NaN and fails every test below): one selection of
+    # the landing samples instead of gathering each term
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pz = z * az
+        pz += b[2]
+        inv = np.float32(1.0) / pz
+        u = z * ax
+        u += b[0]
+        u *= inv
+        v = z * ay
+        v += b[1]
+        v *= inv
+        keep = (z > 0) & (z < np.inf) & (pz > 1e-6)
+        keep &= (u > -1.0) & (u < width)
+        keep &= (v > -1.0) & (v < height)
+    idx = np.flatnonzero(keep)
+    u, v, pz = u.reshape(-1)[idx], v.reshape(-1)[idx], pz.reshape(-1)[idx]
     # pad by one pixel on each side so that the 2 x 2 footprint needs no bounds checks
     wp = width + 2
     near = np.full((height + 2) * wp, np.inf, np.float32)  # each sample at its nearest pixel
@@ -168,6 +174,29 @@ def _fill_cracks(z: np.ndarray, min_valid: int = 5) -> np.ndarray:
     out = z.copy()
     out[ys, xs] = np.nanmedian(nb, axis=0)
     return out
+
+
+def remove_speckles(depth_z_m: np.ndarray, max_px: int, depth_tol: float) -> np.ndarray:
+    """(H, W) float32 copy of ``depth_z_m`` with the small islands made unknown (NaN): the
+    4-connected regions of at most ``max_px`` pixels whose neighbouring depths differ by at
+    most about ``depth_tol`` (relative) and that no larger region continues
+    (``cv2.filterSpeckles`` on log depth in steps of ``log(1 + depth_tol)``).  A depth map
+    clipped to a region of interest keeps, near the region's border, scattered pixels whose
+    depth *errors* put them inside it; warped, each is a spot of the wrong colour.
+    ``max_px`` 0: unchanged."""
+    import cv2
+
+    z = np.array(depth_z_m, np.float32, copy=True)
+    if int(max_px) <= 0:
+        return z
+    invalid = np.int16(-32768)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ok = np.isfinite(z) & (z > 0)
+        q = np.where(ok, np.log(np.where(ok, z, 1.0)) / np.log1p(float(depth_tol)), 0.0)
+    q16 = np.where(ok, np.clip(np.rint(q), -32000, 32000), invalid).astype(np.int16)
+    cv2.filterSpeckles(q16, int(invalid), int(max_px), 1)
+    z[q16 == invalid] = np.nan
+    return z
 
 
 def agree(z: np.ndarray, z_ref: np.ndarray, depth_tol: float, inv_tol: float = 0.0):
@@ -238,12 +267,31 @@ def backward_colour(
     the target pixel lifted by ``target_depth_z_m`` projects inside the source image, in
     front of it, and the source's own depth there agrees within ``depth_tol`` (relative).
     """
+    zt = np.asarray(target_depth_z_m, np.float32)
+    h, w = zt.shape
+    u = np.broadcast_to(np.arange(w, dtype=np.float32)[None, :], (h, w))
+    v = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w))
+    return backward_colour_at(source, u, v, zt, K_dst, dst_cam_from_world, depth_tol)
+
+
+def backward_colour_at(
+    source: Source,
+    u: np.ndarray,
+    v: np.ndarray,
+    target_depth_z_m: np.ndarray,
+    K_dst: np.ndarray,
+    dst_cam_from_world: np.ndarray,
+    depth_tol: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`backward_colour` at given target pixels: ``u``, ``v`` (h, w) float32 pixel
+    coordinates (e.g. one (1, N) row of the known pixels) with their z-depths
+    ``target_depth_z_m`` (h, w); returns ``(rgb (h, w, 3), visible (h, w) bool)``."""
     import cv2
 
     zt = np.asarray(target_depth_z_m, np.float32)
-    h, w = zt.shape
     R, t = relative_pose(dst_cam_from_world, source.cam_from_world)  # src_from_dst
-    ax, ay, az = _pixel_map(R @ np.linalg.inv(K_dst), w, h)
+    A = (R @ np.linalg.inv(K_dst)).astype(np.float32)
+    ax, ay, az = (A[r, 0] * u + (A[r, 1] * v + A[r, 2]) for r in range(3))
     t32 = t.astype(np.float32)
     zs = zt * az + t32[2]
     valid = zs > 1e-6  # False where zt is NaN
@@ -259,11 +307,11 @@ def backward_colour(
         # Python floats: float32 arithmetic (a NumPy float64 scalar would make it float64)
         f, s, c, g, e = (float(Kx[0, 0]), float(Kx[0, 1]), float(Kx[0, 2]), float(Kx[1, 1]),
                          float(Kx[1, 2]))  # fmt: skip
-        u = f * xn + (s * yn + c)
-        v = g * yn + e
-        np.copyto(u, np.float32(-10.0), where=~valid)  # outside: remap's border
-        np.copyto(v, np.float32(-10.0), where=~valid)
-        return u, v
+        pu = f * xn + (s * yn + c)
+        pv = g * yn + e
+        np.copyto(pu, np.float32(-10.0), where=~valid)  # outside: remap's border
+        np.copyto(pv, np.float32(-10.0), where=~valid)
+        return pu, pv
 
     ud, vd = pixels(Kd)
     same_grid = ds.shape == rgb.shape[:2] and np.allclose(Kd, Ki)
@@ -362,10 +410,12 @@ def fill_holes(rgb: np.ndarray, covered: np.ndarray) -> np.ndarray:
     img = np.ascontiguousarray(rgb, np.uint8)
     if covered.all() or not covered.any():
         return img.copy()
+    import cv2
+
     fill = push_pull(img.astype(np.float32), covered)
-    out = img.copy()
-    hole = ~covered
-    out[hole] = np.clip(np.rint(fill[hole]), 0, 255).astype(np.uint8)
+    # rounded and saturated as a whole (a masked gather and scatter of the holes costs more)
+    out = cv2.convertScaleAbs(fill)  # the fill is a mean of colours: >= 0, no sign to lose
+    np.copyto(out, img, where=covered[..., None])
     return out
 
 
@@ -395,6 +445,9 @@ class Synthesised:
     depth_z_m: np.ndarray
 
 
+PACK_BELOW = 0.75  # dibr packs the known target pixels when fewer than this share are known
+
+
 def dibr(
     sources: list[Source],
     K_dst: np.ndarray,
@@ -403,7 +456,10 @@ def dibr(
     height: int,
     depth_tol: float = 0.02,
 ) -> Synthesised:
-    """Depth-image-based rendering of the target camera from ``sources`` (module doc)."""
+    """Depth-image-based rendering of the target camera from ``sources`` (module doc).  The
+    colours are fetched and blended at the target pixels with a merged depth only (the
+    others are holes whatever the sources hold): packed into rows when fewer than
+    :data:`PACK_BELOW` of them are (the same result either way)."""
     if not sources:
         raise ValueError("dibr needs at least one source view")
     warped = np.stack(
@@ -415,13 +471,40 @@ def dibr(
         ]
     )
     zt = merge_depths(warped, depth_tol)
+    # the known target pixels packed into rows of the image's width (remap takes images of
+    # fewer than 2^15 columns), the last row padded with unknown depth; when most pixels are
+    # known, the image itself (packing would cost more than it saves)
+    at = np.flatnonzero(np.isfinite(zt))
+    n = len(at)
+    packed = n < PACK_BELOW * width * height
+    rows = max(1, -(-n // width))
+
+    def pack(values: np.ndarray, pad, flat: bool = False) -> np.ndarray:
+        if not packed:
+            return values
+        out = np.full(rows * width, pad, np.float32)
+        out[:n] = values if flat else values.reshape(-1)[at]
+        return out.reshape(rows, width)
+
+    if packed:
+        u, v = pack(at % width, 0.0, True), pack(at // width, 0.0, True)
+    else:
+        u = np.broadcast_to(np.arange(width, dtype=np.float32)[None, :], (height, width))
+        v = np.broadcast_to(np.arange(height, dtype=np.float32)[:, None], (height, width))
+    z = pack(zt, np.nan)
     colours, weights = [], []
     for s in sources:
-        col, vis = backward_colour(s, zt, K_dst, dst_cam_from_world, depth_tol)
+        col, vis = backward_colour_at(s, u, v, z, K_dst, dst_cam_from_world, depth_tol)
         colours.append(col)
-        vw = view_weights(zt, K_dst, dst_cam_from_world, s.cam_from_world)
-        weights.append(np.where(vis, vw, 0.0))
+        vw = pack(view_weights(zt, K_dst, dst_cam_from_world, s.cam_from_world), 0.0)
+        weights.append(np.where(vis, vw, np.float32(0.0)))
     rgb, covered = blend(colours, weights)
+    if packed:
+        rgb_at, covered_at = rgb, covered
+        rgb = np.zeros((height, width, 3), np.uint8)
+        covered = np.zeros((height, width), bool)
+        rgb.reshape(-1, 3)[at] = rgb_at.reshape(-1, 3)[:n]
+        covered.reshape(-1)[at] = covered_at.reshape(-1)[:n]
     return Synthesised(fill_holes(rgb, covered), covered, zt)
 
 

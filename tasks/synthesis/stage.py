@@ -54,7 +54,7 @@ from tasks.core.geometry import camera_center, interpolate_pose, rotation_angle_
 from tasks.core.image import undistort_rgb, write_picture
 from tasks.core.outputs import SynthesizeOutput
 from tasks.core.selection import held_out_of
-from tasks.core.warp import Source, dibr, mpi
+from tasks.core.warp import Source, dibr, mpi, remove_speckles
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +62,11 @@ COMMON_PARAMS: dict = {
     "depth": "densify",  # densify (the densify stage's depth maps) | ground_truth (renders)
     "n_sources": 4,  # nearest views each target is synthesised from
     "depth_tol": 0.02,  # relative depth agreement (visibility and merging)
+    # depth=densify: islands of at most this share of a depth map's pixels (depth within
+    # depth_tol of their neighbours, none continuing them) are dropped before warping
+    # (tasks.core.warp.remove_speckles; the share of stereo=sgbm's speckle window, h w /
+    # 2000); 0 keeps them.  On +experiment=array: 29.80 -> 30.27 dB, coverage 0.533 -> 0.522
+    "speckle_fraction": 0.0005,
     "ssim_window": 7,  # skimage structural_similarity win_size (odd, >= 3)
     "error_gain": 4.0,  # the error picture shows |synth - photo| times this
     # no view held out: "error" (a plan error saying to set views.holdout) | "skip"
@@ -75,7 +80,7 @@ COMMON_PARAMS: dict = {
 }
 DIBR_PARAMS: dict = dict(COMMON_PARAMS)
 MPI_PARAMS: dict = {**COMMON_PARAMS, "n_planes": 32, "min_alpha": 0.5}
-VIEW_KEYS = ("depth", "n_sources", "depth_tol", "ssim_window", "error_gain")
+VIEW_KEYS = ("depth", "n_sources", "depth_tol", "speckle_fraction", "ssim_window", "error_gain")
 VERSION = {"dibr": "2", "mpi": "1", "metrics": "1", "novel": "1"}
 NOVEL_KEYS = ("novel_path", "novel_frames")
 NOVEL_PREVIEW_WIDTH = 320  # the animation and the strip of the novel path, pixels wide
@@ -107,15 +112,17 @@ def choose_sources(centres: dict, axes: dict, target: str, n: int) -> list[str]:
     return cands[: int(n)]
 
 
-def _source_from_densify(name, image, depth_map, model) -> Source:
+def _source_from_densify(name, image, depth_map, model, params) -> Source:
     i = list(model.names).index(name)
     K = np.asarray(model.K[i], np.float64)
     dist = np.asarray(model.dist)[i] if len(model.dist) else None
+    depth = np.asarray(depth_map.depth_z_m, np.float32)
+    max_px = int(round(float(params["speckle_fraction"]) * depth.size))
     return Source(
         name=name,
         rgb=undistort_rgb(np.asarray(image.rgb), K, dist),
         K_image=K,
-        depth_z_m=np.asarray(depth_map.depth_z_m, np.float32),
+        depth_z_m=remove_speckles(depth, max_px, float(params["depth_tol"])),
         K_depth=np.asarray(depth_map.K, np.float64),
         cam_from_world=np.asarray(depth_map.cam_from_world, np.float64),
     )
@@ -138,7 +145,7 @@ def _sources(params, sources: list, model=None, source_images=None) -> list[Sour
     if params["depth"] == "ground_truth":
         return [_source_from_render(r) for r in sources]
     return [
-        _source_from_densify(dm.name, im, dm, model)
+        _source_from_densify(dm.name, im, dm, model, params)
         for im, dm in zip(source_images, sources, strict=True)
     ]
 
@@ -373,7 +380,7 @@ def _novel_frame(method, params, sources: list, model=None, source_images=None) 
 
 
 # the path's values too: a frame's camera (planner data) is where they put it
-FRAME_KEYS = ("depth", "depth_tol", *NOVEL_KEYS)
+FRAME_KEYS = ("depth", "depth_tol", "speckle_fraction", *NOVEL_KEYS)
 
 
 @task("synthesize.novel_dibr", version=VERSION["novel"], reads=FRAME_KEYS)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -114,6 +116,62 @@ def test_dibr_leaves_the_disocclusion_uncovered_and_fills_it():
     assert out.covered.mean() > 0.85
     assert psnr(out.rgb, truth, out.covered) > 30.0
     assert (out.rgb[row, right_edge + 3] > 0).any()  # filled, not black
+
+
+def test_backward_colour_at_given_pixels_is_the_whole_images_there():
+    """dibr fetches colours only at the known target pixels, packed in rows: the same
+    colours and visibility as the fetch over the whole image."""
+    planes = [(1.0, -0.15, 0.15, -0.15, 0.15), BACKGROUND]
+    src = source_at((-0.1, 0, 0), planes)
+    _, zt = render_planes((0.02, 0.01, 0.0), planes)
+    zt = zt.astype(np.float32)
+    zt[::3, ::5] = np.nan
+    pose = pose_at((0.02, 0.01, 0.0))
+    col, vis = warp.backward_colour(src, zt, K, pose, 0.02)
+    at = np.flatnonzero(np.isfinite(zt))
+    u = (at % W).astype(np.float32).reshape(1, -1)
+    v = (at // W).astype(np.float32).reshape(1, -1)
+    col_at, vis_at = warp.backward_colour_at(src, u, v, zt.reshape(1, -1)[:, at], K, pose, 0.02)
+    assert vis.reshape(-1)[at].mean() > 0.8  # most of them seen
+    np.testing.assert_array_equal(vis_at[0], vis.reshape(-1)[at])
+    np.testing.assert_array_equal(col_at[0], col.reshape(-1, 3)[at])
+
+
+def test_dibr_packed_and_whole_image_paths_agree(monkeypatch):
+    """dibr fetches and blends the known target pixels packed into rows when few are known,
+    over the whole image otherwise: the same picture, coverage and depth bit for bit."""
+    planes = [(1.0, -0.15, 0.15, -0.15, 0.15), BACKGROUND]
+    srcs = [source_at((-0.1, 0, 0), planes, "l"), source_at((0.05, 0.03, 0), planes, "r")]
+    half = np.where(np.arange(W)[None] < W // 2, srcs[1].depth_z_m, np.nan)
+    srcs[1] = dataclasses.replace(srcs[1], depth_z_m=half.astype(np.float32))
+    pose = pose_at((0.0, 0.01, 0.02))
+    out = {}
+    for share in (0.0, 1.01):  # never packed, always packed
+        monkeypatch.setattr(warp, "PACK_BELOW", share)
+        out[share] = warp.dibr(srcs, K, pose, W, H)
+    a, b = out[0.0], out[1.01]
+    assert 0.5 < a.covered.mean() < 1.0
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    np.testing.assert_array_equal(a.covered, b.covered)
+    np.testing.assert_array_equal(a.depth_z_m, b.depth_z_m)
+
+
+def test_remove_speckles_drops_small_islands_and_keeps_surfaces():
+    """A plane with a slope (neighbours 0.1 % apart, one surface), a 5 x 4 island at another
+    depth, a 3 x 3 island touching the plane at the plane's depth (part of it), and a 30 x 30
+    square at another depth: at most 50 pixels go; the 20-pixel island alone does."""
+    z = np.tile(np.linspace(2.0, 2.3, 160, dtype=np.float32), (120, 1))
+    z[10:15, 10:14] = 1.0  # island: 20 px
+    z[50:53, 50:53] = z[50, 49]  # same depth as the plane around it: not an island
+    z[60:90, 100:130] = 1.5  # a surface of 900 px
+    z[:, :3] = np.nan
+    out = warp.remove_speckles(z, 50, 0.02)
+    gone = np.isfinite(z) & ~np.isfinite(out)
+    expected = np.zeros_like(gone)
+    expected[10:15, 10:14] = True
+    np.testing.assert_array_equal(gone, expected)
+    np.testing.assert_array_equal(out[~gone], z[~gone])  # the rest untouched (NaN stays NaN)
+    np.testing.assert_array_equal(warp.remove_speckles(z, 0, 0.02), z)  # 0: unchanged
 
 
 def test_merge_depths_drops_a_lone_near_sample():
