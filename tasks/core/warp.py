@@ -189,6 +189,8 @@ def remove_speckles(depth_z_m: np.ndarray, max_px: int, depth_tol: float) -> np.
     z = np.array(depth_z_m, np.float32, copy=True)
     if int(max_px) <= 0:
         return z
+    if not float(depth_tol) > 0:
+        raise ValueError(f"remove_speckles: depth_tol={depth_tol}, expected > 0")
     invalid = np.int16(-32768)
     with np.errstate(invalid="ignore", divide="ignore"):
         ok = np.isfinite(z) & (z > 0)

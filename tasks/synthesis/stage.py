@@ -12,7 +12,8 @@ as ``evaluate=heldout`` scores the textured mesh (PSNR and SSIM over the covered
 Depth (``depth``):
     * ``densify``: the densify stage's filtered depth maps (``densify=planesweep``, or any
       densifier that writes per-view :class:`~tasks.core.artifacts.DepthMap`), in the SfM
-      model's frame, with the SfM cameras (photos undistorted with them);
+      model's frame, with the SfM cameras (photos undistorted with them), their islands of at
+      most ``speckle_fraction`` of the pixels dropped (:func:`tasks.core.warp.remove_speckles`);
     * ``ground_truth``: the built-in scenes' rendered depth, images and cameras (world frame):
       what synthesis gives with perfect depth.
 
@@ -49,6 +50,7 @@ from pipeline.artifacts import Artifact, Metrics, export_metrics
 from pipeline.artifacts import empty as _empty
 from pipeline.graph import Node, PlanError
 from pipeline.taskdef import schema, task
+from tasks.core.artifacts import InputError
 from tasks.core.evaluation import compare_images, side_by_side
 from tasks.core.geometry import camera_center, interpolate_pose, rotation_angle_deg
 from tasks.core.image import undistort_rgb, write_picture
@@ -117,12 +119,18 @@ def _source_from_densify(name, image, depth_map, model, params) -> Source:
     K = np.asarray(model.K[i], np.float64)
     dist = np.asarray(model.dist)[i] if len(model.dist) else None
     depth = np.asarray(depth_map.depth_z_m, np.float32)
-    max_px = int(round(float(params["speckle_fraction"]) * depth.size))
+    share, tol = float(params["speckle_fraction"]), float(params["depth_tol"])
+    if not (0.0 <= share < 1.0 and tol > 0.0):
+        raise InputError(
+            f"synthesize.speckle_fraction={share} (expected 0 <= it < 1) or "
+            f"synthesize.depth_tol={tol} (expected > 0) is out of range"
+        )
+    max_px = int(round(share * depth.size))
     return Source(
         name=name,
         rgb=undistort_rgb(np.asarray(image.rgb), K, dist),
         K_image=K,
-        depth_z_m=remove_speckles(depth, max_px, float(params["depth_tol"])),
+        depth_z_m=remove_speckles(depth, max_px, tol),
         K_depth=np.asarray(depth_map.K, np.float64),
         cam_from_world=np.asarray(depth_map.cam_from_world, np.float64),
     )
