@@ -19,10 +19,14 @@ Reads: nothing but its ``params`` (:data:`DEFAULT_PARAMS`).  Writes:
   focus plane, colours averaged) focused at ``dof_focus_m``.
 
 Image formation (linear light, then sRGB): the colour of a ground point is a palette by height
-and slope (meadow, forest, rock, snow) times multi-octave value noise of its x, y (1 m to
+and slope (meadow, forest, rock, snow) times multi-octave value noise of its x, y (3 cm to
 200 m), trees dark green, buildings light walls; Lambert shading under a sun from the south-
-west plus sky light; the sky a blue gradient.  Haze by the scattering model (``haze_beta``,
-``airlight``; :func:`tasks.core.haze.add_haze`).  Colour images
+west plus sky light; the sky a blue gradient.  Noise octaves finer than twice a pixel's footprint
+fade (a level of detail): the footprint's major axis for the photos, its minor axis at the
+pinhole's sub-pixel for the depth-of-field set, whose jittered aperture samples antialias
+(with the major axis the ground in focus, seen at grazing incidence, kept no detail finer
+than 15 cm and a focus estimate found 157 m for 12 m).  Haze by the scattering model
+(``haze_beta``, ``airlight``; :func:`tasks.core.haze.add_haze`).  Colour images
 are rendered at ``supersample`` x and box-downsampled.  Ray casting: open3d
 (:class:`tasks.core.raycast.RayCaster`); everything else hand-written.
 
@@ -109,7 +113,7 @@ RENDER_KEYS = (
     "aperture_samples",
     "dof_views",
 )
-VERSION = {"dem": "1", "scene": "1", "render": "1"}
+VERSION = {"dem": "1", "scene": "1", "render": "2"}
 
 SENSOR_MM = (36.0, 24.0)
 SUN = np.array([0.45, 0.55, 0.70]) / np.linalg.norm([0.45, 0.55, 0.70])  # from the south-west
@@ -395,9 +399,13 @@ def _rays(K, pose, w, h, ss, origin_offsets=None, focus_m=None, jitter=(0.0, 0.0
     return origins, dirs
 
 
-def _shade(caster, scene: OutdoorScene, origins, dirs, pixel_rad: float):
+def _shade(caster, scene: OutdoorScene, origins, dirs, pixel_rad: float, minor_axis=False):
     """(N, 3) linear haze-free colour and (N,) ray length (inf: sky) of each ray;
-    ``pixel_rad``: the angle a pixel spans."""
+    ``pixel_rad``: the angle a pixel (or a sub-pixel sample) spans.  The texture's level of
+    detail follows the pixel's footprint on the surface: its major axis, stretched by 1 / cos
+    at grazing incidence (no aliasing along it, but the detail across it is lost too), or
+    with ``minor_axis`` its minor axis (the detail across the view kept; for renders whose
+    many jittered samples per pixel antialias along it)."""
     import open3d as o3d
 
     rays = np.concatenate([origins, dirs], 1).astype(np.float32)
@@ -412,7 +420,8 @@ def _shade(caster, scene: OutdoorScene, origins, dirs, pixel_rad: float):
         n *= np.where((n * dirs[hit]).sum(1) > 0, -1.0, 1.0)[:, None]  # face the ray
         mat = scene.face_material[prim[hit].astype(np.int64)]
         cos = np.clip(-(n * dirs[hit]).sum(1), 0.05, 1.0)
-        albedo = surface_colour(X, n, mat, scene.relief_m, t[hit] * pixel_rad / cos)
+        footprint = t[hit] * pixel_rad / (1.0 if minor_axis else cos)
+        albedo = surface_colour(X, n, mat, scene.relief_m, footprint)
         if scene.ortho.size:  # a read DEM: the ground's colour from its orthophoto
             ground = mat == 0
             albedo[ground] = _ortho_colour(scene, X[ground]) * (
@@ -468,8 +477,12 @@ def _depth_of_field_set(out: OutdoorView, caster, scene, pose, K, w, h, ss, p) -
     s = float(p["dof_focus_m"])
     fx = float(p["dof_focal_mm"]) / SENSOR_MM[0] * w
     Kd = intrinsics(fx, fx, K[0, 2], K[1, 2])
+    # the texture's detail at the footprint's minor axis and the pinhole's sub-pixel, in
+    # both images: with the major axis, the ground in focus (at grazing incidence) loses
+    # every octave finer than 15 cm and has less detail than mountains blurred by 7 px, so
+    # neither the reference nor a focus estimate sees where the focus is
     o, d = _rays(Kd, pose, w, h, ss)
-    sharp, _ = _shade(caster, scene, o, d, 1.0 / (fx * ss))
+    sharp, _ = _shade(caster, scene, o, d, 1.0 / (fx * ss), minor_axis=True)
     zbuf, _, _ = caster.cast(Kd, pose, w, h)
     aperture = f_m / float(p["dof_f_number"])
     m = max(int(np.ceil(np.sqrt(int(p["aperture_samples"]) * 4 / np.pi))), 1)
@@ -481,7 +494,7 @@ def _depth_of_field_set(out: OutdoorView, caster, scene, pose, K, w, h, ss, p) -
     for ax, ay in zip(gx[inside] * aperture / 2, gy[inside] * aperture / 2):
         jit = tuple(rng.uniform(-0.5, 0.5, 2))
         o, d = _rays(Kd, pose, w, h, 1, (ax, ay), s, jit)
-        c, _ = _shade(caster, scene, o, d, 1.0 / fx)
+        c, _ = _shade(caster, scene, o, d, 1.0 / (fx * ss), minor_axis=True)
         acc += c
     # the sensor diagonal whose pixels the thin-lens formulas must use: the image distance
     # f s / (s - f) spans fx pixels (the focus plane is where the pinhole grid is sharp)

@@ -94,3 +94,20 @@ def test_e_absr_by_hand():
     assert absolute == pytest.approx((0.1 + 0.1 + 22 / 40) / 3)
     dn, tn = np.array([11, 18, 18]) / 18, np.array([10, 20, 40]) / 40
     assert normalised == pytest.approx(np.mean(np.abs(dn - tn) / tn))
+
+
+@pytest.mark.slow
+def test_the_focus_distance_of_the_thin_lens_view_is_found_within_10_percent():
+    """The 85 mm f/1.4 view focused at 12 m, at 640 x 480: the median depth of the 2 %
+    sharpest pixels is the focus distance.  The ground in focus is seen at grazing incidence;
+    with the texture's level of detail at the footprint's major axis it had no detail finer
+    than 15 cm, and the estimate found 456 m (the far mountains, blurred by 7.6 px, kept
+    more detail than it)."""
+    from tasks.core.image import srgb_to_linear
+    from tasks.enhance.lens import focus_distance
+
+    p = defaults(od.OutdoorDatasetConfig, aperture_samples=16, dof_views=1)
+    sc = od.build_scene(p, od.build_dem(p))
+    view = od.render_outdoor_view(sc, 0, {**p, "index": 0})
+    est, _ = focus_distance(srgb_to_linear(view.dof_reference), view.dof_depth_z_m, 0.02, 1.0)
+    assert abs(est / p["dof_focus_m"] - 1.0) < 0.1, est  # measured 12.6 m with 48 samples
