@@ -25,7 +25,7 @@ west plus sky light; the sky a blue gradient.  Noise octaves finer than twice a 
 fade (a level of detail): the footprint's major axis for the photos, its minor axis at the
 pinhole's sub-pixel for the depth-of-field set, whose jittered aperture samples antialias
 (with the major axis the ground in focus, seen at grazing incidence, kept no detail finer
-than 15 cm and a focus estimate found 157 m for 12 m).  Haze by the scattering model
+than 15 cm and a focus estimate found 456 m for 12 m).  Haze by the scattering model
 (``haze_beta``, ``airlight``; :func:`tasks.core.haze.add_haze`).  Colour images
 are rendered at ``supersample`` x and box-downsampled.  Ray casting: open3d
 (:class:`tasks.core.raycast.RayCaster`); everything else hand-written.

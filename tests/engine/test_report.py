@@ -794,7 +794,13 @@ def open_page(driver, path: Path) -> tuple[list[str], list[dict]]:
     url = Path(path).resolve().as_uri()
     for _ in range(3):  # a loaded machine once left the browser on the page before
         driver.get(url)  # returns after the load event: images done
+        # ... or, on a loaded machine, while the page is still loading (a 2-core CI run saw
+        # "loading" three times in a row): wait for it rather than restart the load
+        deadline = time.monotonic() + 60.0
         state = driver.execute_script("return [document.URL, document.readyState];")
+        while state[0] == url and state[1] != "complete" and time.monotonic() < deadline:
+            time.sleep(0.5)
+            state = driver.execute_script("return [document.URL, document.readyState];")
         if state == [url, "complete"]:
             break
         time.sleep(1.0)
