@@ -87,6 +87,13 @@ def _pixel_map(A: np.ndarray, width: int, height: int) -> tuple:
     return tuple(A[r, 0] * u + (A[r, 1] * v + A[r, 2]) for r in range(len(A)))
 
 
+def _pixel_grid(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(u, v)`` (height, width) float32 pixel coordinates of the grid (read-only views)."""
+    u = np.broadcast_to(np.arange(width, dtype=np.float32)[None, :], (height, width))
+    v = np.broadcast_to(np.arange(height, dtype=np.float32)[:, None], (height, width))
+    return u, v
+
+
 def forward_warp_depth(
     depth_z_m: np.ndarray,
     K_src: np.ndarray,
@@ -271,8 +278,7 @@ def backward_colour(
     """
     zt = np.asarray(target_depth_z_m, np.float32)
     h, w = zt.shape
-    u = np.broadcast_to(np.arange(w, dtype=np.float32)[None, :], (h, w))
-    v = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w))
+    u, v = _pixel_grid(w, h)
     return backward_colour_at(source, u, v, zt, K_dst, dst_cam_from_world, depth_tol)
 
 
@@ -491,8 +497,7 @@ def dibr(
     if packed:
         u, v = pack(at % width, 0.0, True), pack(at // width, 0.0, True)
     else:
-        u = np.broadcast_to(np.arange(width, dtype=np.float32)[None, :], (height, width))
-        v = np.broadcast_to(np.arange(height, dtype=np.float32)[:, None], (height, width))
+        u, v = _pixel_grid(width, height)
     z = pack(zt, np.nan)
     colours, weights = [], []
     for s in sources:
