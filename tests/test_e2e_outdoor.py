@@ -1,11 +1,13 @@
-"""End to end: ``+experiment=outdoor`` (issue 16, in progress) at 160 x 120.
+"""End to end: ``+experiment=outdoor`` (issue 16) at 160 x 120.
 
 The built-in landscape, its coarse elevation model, depth from it at the phones' poses,
 aligned, scored over random pose distortions; haze removal, depth of field and focus
 distance from that depth.  What holds already is asserted: the chain runs and writes the
 DESIGN.md metric names, and the layered depth of field matches the ray-traced thin-lens image
 better than one Gaussian per pixel and above 30 dB.  The alignment's and the focus
-estimate's targets are not met yet (see the issue's note)."""
+estimate's targets hold at 640 x 480 (the preset; ``tests/tasks/test_outdoor.py``), not at
+this size: a pixel here is 4 times the angle, the orientation comes out 0.013 rad off and the
+in-focus ground spans too few pixels to carry detail."""
 
 from __future__ import annotations
 
@@ -62,7 +64,9 @@ def test_the_real_gsi_tile_through_the_chain(tmp_path_factory):
     for k in NAMES[:7]:
         assert k in m and math.isfinite(m[k]), k
     # the tile's own relief, seen from 30 m: the model's depth at the given poses is already
-    # close, and the alignment brings the absolute E_absr down (measured: 0.046 -> 0.024;
-    # the normalised one rises, 0.044 -> 0.060: see the issue's note)
+    # close, and the alignment brings both E_absr down (measured: 0.046 -> 0.021 absolute,
+    # 0.044 -> 0.025 normalised; before the warp kept away from smooth relief the normalised
+    # one rose to 0.060)
     assert m["terrain.e_absr"] < 0.8 * m["terrain.unaligned.e_absr"]
+    assert m["terrain.e_absr_norm"] < 0.8 * m["terrain.unaligned.e_absr_norm"]
     assert m["terrain.unaligned.e_absr"] < 0.2

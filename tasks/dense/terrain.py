@@ -20,11 +20,14 @@ Method, per view (after METHODS.md "Depth from a terrain model"):
    refined pose.
 3. Free-form warp to the photo: the photo's sky pixels become sky; pixels the model leaves
    as sky but the photo shows as ground (trees or buildings above a ridge, a ridge a few
-   pixels off) take the depth just below them; then log-depth is filtered by a guided filter
-   with the photo as the guide (He et al.), so that depth edges follow the photo's edges.
-   Chosen over as-rigid-as-possible registration and matting: it needs no trimap, runs in
-   milliseconds and handles the two errors that dominate here (the skyline and objects the
-   model lacks).
+   pixels off) take the depth just below them; then, within ``guided_radius`` of a depth edge
+   (log-depth spanning more than ``depth_edge_log`` there), log-depth is filtered by a guided
+   filter with the photo as the guide (He et al.), bounded by the depths on either side, so
+   that depth edges follow the photo's edges; away from the edges the model's depth is kept
+   (filtering it everywhere pulled the far ridges 1-3 % nearer: measured 0.061 against 0.043
+   normalised E_absr at the true poses).  Chosen over as-rigid-as-possible registration and
+   matting: it needs no trimap, runs in milliseconds and handles the two errors that dominate
+   here (the skyline and objects the model lacks).
 
 Evaluation (``terrain.metrics``, views with ground-truth depth): E_absr = mean |d - d*| / d*
 over the pixels of finite true depth, on absolute depth and on depth normalised to [0, 1]
@@ -69,7 +72,7 @@ DEFAULT_PARAMS: dict = {
 DEPTH_KEYS = ("align", "max_angle_rad", "edge_cap_px", "depth_edge_log",
               "edge_weight_depth_m", "guided_radius", "guided_eps")  # fmt: skip
 EVAL_KEYS = (*DEPTH_KEYS, "trials", "trial_sigma_rad", "seed")
-VERSION = {"depth": "1", "metrics": "1"}
+VERSION = {"depth": "2", "metrics": "2"}
 
 
 @dataclass
@@ -261,7 +264,10 @@ def refine_orientation(depth, K, pose, photo_rgb, p) -> tuple[np.ndarray, list]:
 
 def warp_to_photo(depth: np.ndarray, photo_rgb: np.ndarray, p) -> np.ndarray:
     """Step 3 of the module doc: the photo's sky, the model's missing ground filled from
-    below, log-depth guided-filtered by the photo."""
+    below, log-depth guided-filtered by the photo within ``guided_radius`` of a depth edge
+    (a jump of ``depth_edge_log``), bounded there by the depths on either side."""
+    import cv2
+
     from tasks.core.haze import guided_filter
 
     sky = sky_mask(photo_rgb)
@@ -283,9 +289,17 @@ def warp_to_photo(depth: np.ndarray, photo_rgb: np.ndarray, p) -> np.ndarray:
     d[sky] = np.inf
     fin = np.isfinite(d)
     if fin.any():
+        r = int(p["guided_radius"])
         ld = np.where(fin, np.log(np.where(fin, d, 1.0)), np.log(d[fin].max()))
-        sm = guided_filter(grey01(photo_rgb), ld, int(p["guided_radius"]), float(p["guided_eps"]))
-        d = np.where(fin, np.exp(sm), np.inf)
+        sm = guided_filter(grey01(photo_rgb), ld, r, float(p["guided_eps"]))
+        # only within the filter's reach of a depth edge: elsewhere the model's smooth
+        # relief is what the photo shows, and averaging it would only pull the far ridges
+        # nearer (the farthest depth 1-3 % short, measured; E_absr normalised by it rose)
+        k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+        ld32 = ld.astype(np.float32)
+        lo, hi = cv2.erode(ld32, k), cv2.dilate(ld32, k)
+        edge = (hi - lo) > float(p["depth_edge_log"])
+        d = np.where(fin & edge, np.exp(np.clip(sm, lo, hi)), d)
     return d
 
 

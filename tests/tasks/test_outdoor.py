@@ -69,8 +69,8 @@ def test_the_model_depth_at_the_true_pose_is_close_to_the_truth(scene):
 
 
 def test_orientation_refinement_corrects_the_pitch(scene):
-    # (yaw and roll are only weakly pinned by this scene's smooth skyline: not asserted,
-    # the open part of issue 16)
+    # (yaw and roll are only weakly pinned by this scene's smooth skyline: not asserted;
+    # over the preset's 51 distortions the angle error goes from 0.0155 to 0.0083 rad)
     dem, sc, _ = scene
     p320 = {**P, "width": 320, "height": 240, "dof_views": 0, "index": 1}
     sc320 = od.build_scene(p320, dem)
@@ -85,6 +85,57 @@ def test_orientation_refinement_corrects_the_pitch(scene):
     err = np.array(ypr_from_cam(pose)) - ypr
     assert cost[1] < cost[0]
     assert abs(err[1]) < 0.003, err  # from 0.012
+
+
+def test_the_warp_moves_depth_edges_to_the_photos_and_keeps_the_smooth_relief():
+    """A ground whose depth rises smoothly to the skyline, and an object 20 m away that the
+    model puts 2 px right of where the photo shows it: the guided warp moves the object's
+    edges to the photo's, and leaves every pixel away from the edges (the farthest ridge
+    included) exactly as the model has it."""
+    h, w = 60, 80
+    rows = np.arange(h, dtype=np.float64)[:, None]
+    ground = np.broadcast_to(3000.0 * np.exp(-0.03 * (rows - 10)), (h, w)).copy()
+    model = ground.copy()
+    model[:10] = np.inf  # the sky
+    model[30:, 32:52] = 20.0  # the object, 2 px right of the photo's
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[:10] = 230
+    rgb[10:] = (110 + 20 * np.sin(np.arange(w) / 3.0))[None, :, None].astype(np.uint8)
+    rgb[30:, 30:50] = 25
+    out = tr.warp_to_photo(model, rgb, defaults(tr.TerrainConfig))
+    assert np.isinf(out[:10]).all() and np.isfinite(out[10:]).all()
+    away = np.ones((h, w), bool)
+    away[:10] = False
+    away[30 - 5 :, 30 - 5 : 52 + 5] = False
+    assert np.array_equal(out[away], model[away])
+    assert out[10:].max() == model[10:].max()
+    # the two columns the photo shows as the object and the model as ground come nearer by
+    # a factor of 5 (in log-depth the guided filter's transition is soft: measured 160 and
+    # 108 m for 1050 m of ground), the two of the reverse go farther by as much (126, 166 m)
+    assert (out[35:, 30:32] < 0.2 * ground[35:, 30:32]).all()
+    assert (out[35:, 50:52] > 5 * 20.0).all()
+    assert np.allclose(out[35:, 37:46], 20.0, rtol=0.05)  # its inside, the reach away
+
+
+@pytest.mark.slow
+def test_aligned_depth_at_the_true_poses_is_within_the_target_at_full_size():
+    """The three 640 x 480 photos at their true poses: the warp to the photo leaves the
+    model's far ridges as they are, so normalising by the maximum costs nothing (measured:
+    0.043 normalised and absolute; with the guided filter everywhere the farthest depth came
+    1-3 % short and the normalised E_absr was 0.061).  Over random pose distortions the
+    preset measures 0.047; this is the floor the DEM allows, at most 0.05 required."""
+    p = defaults(od.OutdoorDatasetConfig, dof_views=0)
+    dem = od.build_dem(p)
+    sc = od.build_scene(p, dem)
+    caster = RayCaster(*terrain_mesh(dem))
+    tp = defaults(tr.TerrainConfig)
+    rows = []
+    for i in range(3):
+        v = od.render_outdoor_view(sc, i, {**p, "index": i})
+        raw = tr.render_depth(caster, v.K, v.cam_from_world, 640, 480)
+        rows.append(tr.e_absr(tr.warp_to_photo(raw, v.rgb, tp), v.depth_z_m))
+    absolute, normalised = np.mean(rows, axis=0)
+    assert normalised < 0.046 and normalised < 1.05 * absolute, rows
 
 
 def test_e_absr_by_hand():
