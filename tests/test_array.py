@@ -278,6 +278,52 @@ def test_occlusion_handling_recovers_the_background_beside_an_occluder():
     assert best_half < 0.02 and plain > 0.04  # measured: 0.0 and 0.068 (sides: 0.003)
 
 
+def test_winner_is_the_first_minimum_with_its_runner_up_two_steps_away():
+    from tasks.core.multibaseline import winner
+
+    # one pixel per case: a clear minimum, a tie (the first wins, as argmin), the minimum
+    # at the first hypothesis, and a runner-up next to the winner (not counted)
+    volume = np.array(
+        [[5.0, 1.0, 0.5, 5.0], [2.0, 3.0, 3.0, 1.0], [1.0, 1.0, 4.0, 0.9], [3.0, 4.0, 4.0, 4.0],
+         [4.0, 4.0, 4.0, 2.0]], np.float32,
+    )[:, None, :]  # fmt: skip
+    before = volume.copy()
+    best, frac, uniq = winner(volume, "parabola")
+    assert np.array_equal(volume, before)  # changed while the runner-up is found, restored
+    assert best[0].tolist() == [2, 0, 0, 2]
+    assert frac[0, 0] == pytest.approx(2 + (2.0 - 3.0) / (2 * (2.0 - 2 * 1.0 + 3.0)))
+    # runner-ups at least 2 steps away: 4 (not the 3 beside it), 1 (the tie itself), 4, 2
+    # (not the 1.0 beside it)
+    assert uniq[0].tolist() == pytest.approx([(4 - 1) / 4, 0.0, (4 - 0.5) / 4, (2 - 0.9) / 2])
+
+
+def test_lowest_sorted_is_what_sorting_all_gives():
+    from tasks.core.warp import lowest_sorted
+
+    rng = np.random.default_rng(3)
+    for n in range(1, 11):
+        k = (n + 1) // 2
+        z = rng.integers(0, 4, (n, 6, 5)).astype(np.float32)  # ties
+        assert np.array_equal(lowest_sorted(z.copy(), k), np.sort(z, axis=0)[:k]), n
+
+
+def test_plane_gradients_of_an_inverse_depth_plane_are_its_coefficients():
+    h, w = 30, 40
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    rho = 0.5 + 0.01 * u - 0.02 * v
+    valid = np.ones((h, w), bool)
+    valid[10:13, 10:13] = False  # holes the window fits around
+    valid[20:, 30:] = False
+    a, gu, gv = mb.plane_gradients(rho, valid, 7)
+    inside = np.zeros((h, w), bool)
+    inside[3:-3, 3:-3] = True  # the whole window in the image
+    fit = inside & np.isfinite(a)
+    assert fit.sum() > 0.9 * (inside & valid).sum()
+    assert np.allclose(a[fit], rho[fit]) and np.allclose(gu[fit], 0.01)
+    assert np.allclose(gv[fit], -0.02)
+    assert np.isnan(a[25:, 35:]).all()  # no valid pixel in the window
+
+
 def test_lr_check_drops_what_the_neighbours_contradict():
     poses = grid_poses()
     z = np.full((H, W), 1.0, np.float32)

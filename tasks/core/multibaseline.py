@@ -29,7 +29,7 @@ from tasks.core.artifacts import InputError
 from tasks.core.geometry import backproject_map, camera_center, rotation_angle_deg
 from tasks.core.image import to_gray
 from tasks.core.roi import points_in_box
-from tasks.core.warp import sort_small_axis0
+from tasks.core.warp import lowest_sorted
 
 log = logging.getLogger(__name__)
 
@@ -312,10 +312,8 @@ def _aggregate(costs: dict[str, list[np.ndarray]], mode: str, w: int) -> np.ndar
             cv2.boxFilter(c, -1, (w, w), dst=every[i], normalize=True,
                           borderType=cv2.BORDER_REFLECT)  # fmt: skip
         k = max(1, (len(every) + 1) // 2)
-        if k < len(every):
-            sort_small_axis0(every)  # a sorting network: np.partition strides across planes
-            every = every[:k]
-        return every.mean(axis=0)
+        # sorting networks: np.partition strides across planes
+        return lowest_sorted(every, k).mean(axis=0)
     if mode == "all":
         every = [c for cs in costs.values() for c in cs]
         return _box(sum(every[1:], every[0].copy()) / np.float32(len(every)), w)
@@ -374,18 +372,30 @@ def subpixel_offset(c_m: np.ndarray, c_0: np.ndarray, c_p: np.ndarray, kind: str
 
 
 def winner(volume: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(index (H, W) int, fractional index (H, W) float64, uniqueness (H, W) float32)``."""
+    """``(index (H, W) int, fractional index (H, W) float64, uniqueness (H, W) float32)`` of
+    a finite cost volume (D, H, W): the first minimum along D (as ``argmin``), its sub-step
+    offset, and ``(c2 - c1) / c2`` with c2 the least cost at least 2 steps from it.
+
+    Reductions over the leading axis only: ``np.argmin(volume, axis=0)`` copies the volume
+    to put D last (0.8 s of a corner view's 3.6 s, measured); ``min`` along it does not.
+    ``volume`` is changed while c2 is found and given back as it was."""
     D = volume.shape[0]
-    best = np.argmin(volume, axis=0)
+    c1 = volume.min(axis=0)
+    best = np.zeros(c1.shape, np.intp)
+    for k in range(D - 1, -1, -1):  # downwards: the first of equal minima wins, as argmin
+        np.copyto(best, k, where=volume[k] == c1)
     take = lambda i: np.take_along_axis(volume, i[None], axis=0)[0]  # noqa: E731
     i0 = np.clip(best, 1, D - 2)
     off = subpixel_offset(take(i0 - 1), take(i0), take(i0 + 1), kind)
     frac = best + np.where(best == i0, off, 0.0)
-    c1 = take(best)
-    c2 = np.full(c1.shape, np.inf, np.float32)
-    for k in range(D):
-        far = np.abs(best - k) >= 2
-        np.minimum(c2, np.where(far, volume[k], np.inf), out=c2)
+    # c2: the three hypotheses around the winner set to inf, the minimum, then put back
+    around = [np.clip(best + o, 0, D - 1)[None] for o in (-1, 0, 1)]
+    kept = [np.take_along_axis(volume, i, axis=0) for i in around]
+    for i in around:
+        np.put_along_axis(volume, i, np.inf, axis=0)
+    c2 = volume.min(axis=0)
+    for i, v in zip(around[::-1], kept[::-1]):
+        np.put_along_axis(volume, i, v, axis=0)
     with np.errstate(divide="ignore", invalid="ignore"):
         uniq = np.where(np.isfinite(c2) & (c2 > 0), (c2 - c1) / c2, 0.0)
     return best, frac, np.clip(uniq, 0.0, 1.0).astype(np.float32)

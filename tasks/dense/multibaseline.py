@@ -171,16 +171,19 @@ def plane_gradients(rho: np.ndarray, valid: np.ndarray, w: int) -> tuple[np.ndar
     s0, su, sv = corr(m, one), corr(m, ku), corr(m, kv)
     suu, svv, suv = corr(m, ku * ku), corr(m, kv * kv), corr(m, ku * kv)
     sz, szu, szv = corr(z, one), corr(z, ku), corr(z, kv)
-    A = np.stack(
-        [np.stack([s0, su, sv], -1), np.stack([su, suu, suv], -1), np.stack([sv, suv, svv], -1)],
-        -2,
-    )
-    rhs = np.stack([sz, szu, szv], -1)
-    det = np.linalg.det(A)
+    # the symmetric 3 x 3 normal equations [[s0 su sv] [su suu suv] [sv suv svv]] x = [sz
+    # szu szv] solved per pixel by the adjugate (np.linalg.solve over the pixels took 0.3 s
+    # at 640 x 480)
+    c00, c01, c02 = suu * svv - suv * suv, sv * suv - su * svv, su * suv - sv * suu
+    c11, c12, c22 = s0 * svv - sv * sv, su * sv - s0 * suv, s0 * suu - su * su
+    det = s0 * c00 + su * c01 + sv * c02
     ok = (s0 >= 3) & (np.abs(det) > 1e-9)
-    sol = np.full(rhs.shape, np.nan)
-    sol[ok] = np.linalg.solve(A[ok], rhs[ok][..., None])[..., 0]
-    return sol[..., 0], sol[..., 1], sol[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(ok, 1.0 / det, np.nan)
+    a = (c00 * sz + c01 * szu + c02 * szv) * inv
+    gu = (c01 * sz + c11 * szu + c12 * szv) * inv
+    gv = (c02 * sz + c12 * szu + c22 * szv) * inv
+    return a, gu, gv
 
 
 def multibaseline_depth(
