@@ -250,8 +250,9 @@ class _Neighbour:
         A[:, 2] -= rho * self.Kb  # (I - rho K b e3^T) in pixels: K (I - rho b e3^T) K^-1
         return self.H_rot @ A
 
-    def warp(self, rho: float, size: tuple[int, int]) -> np.ndarray:
-        """(H, W, 3) source features sampled at the reference pixels; NaN outside."""
+    def warp(self, rho: float, size: tuple[int, int], dst: np.ndarray | None = None):
+        """(H, W, 3) source features sampled at the reference pixels; NaN outside.  ``dst``:
+        an (H, W, 3) float32 buffer to write them into (returned)."""
         M = self.matrix(rho)
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
         if abs(M[2, 0]) < 1e-12 and abs(M[2, 1]) < 1e-12:
@@ -259,6 +260,7 @@ class _Neighbour:
                 self.feat,
                 M[:2] / M[2, 2],
                 size,
+                dst=dst,
                 flags=flags,
                 borderMode=cv2.BORDER_CONSTANT,
                 borderValue=(np.nan, np.nan, np.nan),
@@ -267,20 +269,24 @@ class _Neighbour:
             self.feat,
             M,
             size,
+            dst=dst,
             flags=flags,
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=(np.nan, np.nan, np.nan),
         )
 
 
-def pixel_cost(ref: np.ndarray, warped: np.ndarray, gradient_weight: float, trunc: float):
+def pixel_cost(ref: np.ndarray, warped: np.ndarray, gradient_weight: float, trunc: float,
+               out: np.ndarray | None = None, in_place: bool = False):  # fmt: skip
     """(H, W) float32 truncated absolute differences of grey level and gradients; the maximum
-    where the warped sample is outside the source image (NaN)."""
-    d = cv2.absdiff(warped, ref)  # NaN stays NaN
+    where the warped sample is outside the source image (NaN).  ``out``: an (H, W) float32
+    buffer for it; ``in_place``: ``warped`` may be overwritten (no temporary)."""
+    d = cv2.absdiff(warped, ref, dst=warped if in_place else None)  # NaN stays NaN
     t = float(trunc)
     cv2.min(d, (t, t, t, t), dst=d)  # this build's min takes trunc for NaN: the maximum cost
     g = float(gradient_weight)
-    cost = cv2.transform(d, np.array([[1.0, g, g]], np.float32))  # the channels' weighted sum
+    # the channels' weighted sum
+    cost = cv2.transform(d, np.array([[1.0, g, g]], np.float32), dst=out)
     cv2.patchNaNs(cost, t * (1.0 + 2.0 * g))  # a build whose min keeps NaN: the same
     return cost
 
@@ -345,6 +351,23 @@ def cost_volume(
     win = window_of(params, w, h)
     gw, tr = float(params["gradient_weight"]), float(params["truncate"])
     volume = np.empty((len(rho), h, w), np.float32)
+    if mode == "best_half":
+        # into buffers allocated once (fresh 1-4 MB arrays per step cost a fifth of the time)
+        every = np.empty((len(neighbours), h, w), np.float32)
+        warped = np.empty((h, w, 3), np.float32)
+        cost = np.empty((h, w), np.float32)
+        half = max(1, (len(neighbours) + 1) // 2)
+        for k, r in enumerate(rho):
+            for i, nb in enumerate(neighbours):
+                nb.warp(float(r), (w, h), dst=warped)
+                pixel_cost(ref_feat, warped, gw, tr, out=cost, in_place=True)
+                cv2.boxFilter(cost, -1, (win, win), dst=every[i], normalize=True,
+                              borderType=cv2.BORDER_REFLECT)  # fmt: skip
+            # sorting networks: np.partition strides across planes
+            np.mean(lowest_sorted(every, half), axis=0, out=volume[k])
+            if progress is not None:
+                progress(f"hypothesis {k + 1}/{len(rho)}")
+        return volume
     for k, r in enumerate(rho):
         costs: dict[str, list[np.ndarray]] = {}
         for nb in neighbours:

@@ -236,27 +236,20 @@ def sort_small_axis0(z: np.ndarray) -> None:
 def lowest_sorted(z: np.ndarray, k: int) -> np.ndarray:
     """The ``k`` smallest of (n, ...) ``z`` along its first axis, ascending: ``z[:k]``
     afterwards (``z`` is overwritten; bit for bit what sorting all n gives there).  For
-    ``k = ceil(n / 2)`` and n <= 8 (best-half window costs) by Batcher's half-cleaner: each
-    half sorted, then ``min(a_i, b_(k-1-i))`` holds exactly the k smallest (one inf plane
-    pads an odd n), sorted once more: 16 compare-exchanges for n = 8 where sorting all
-    takes 28."""
+    n = 6 or 8 and ``k = n / 2`` (best-half window costs) by Batcher's half-cleaner: each
+    half sorted, then ``min(a_i, b_(k-1-i))`` holds exactly the k smallest, sorted once more
+    (16 compare-exchanges for n = 8 where sorting all takes 28; for fewer planes sorting all
+    is as quick)."""
     n = len(z)
-    if k >= n:
-        sort_small_axis0(z)
-        return z
-    if n > 8 or k != (n + 1) // 2:
-        sort_small_axis0(z)
-        return z[:k]
-    if n % 2:  # pad an odd count: the inf plane is never among the k smallest
-        pad = np.empty((n + 1, *z.shape[1:]), z.dtype)
-        pad[:n], pad[n] = z, np.inf
-        z = pad
-    a, b = z[:k], z[k:]
-    sort_small_axis0(a)
-    sort_small_axis0(b)
-    np.minimum(a, b[::-1], out=a)
-    sort_small_axis0(a)
-    return a
+    if n in (6, 8) and k == n // 2:
+        a, b = z[:k], z[k:]
+        sort_small_axis0(a)
+        sort_small_axis0(b)
+        np.minimum(a, b[::-1], out=a)
+        sort_small_axis0(a)
+        return a
+    sort_small_axis0(z)
+    return z[:k]
 
 
 def merge_depths(warped: np.ndarray, depth_tol: float, inv_tol: float = 0.0) -> np.ndarray:

@@ -88,7 +88,7 @@ ARRAY_PARAMS: dict = {
 }
 CHOICES = ("adaptive", "fixed")
 
-VERSION = {"coarse": "1", "choose": "1", "select": "1", "metrics": "1"}
+VERSION = {"coarse": "2", "choose": "1", "select": "1", "metrics": "1"}
 
 ArrayViewsConfig = schema(
     "ArrayViewsConfig",
@@ -130,18 +130,36 @@ def _view(model: SparseModel, image: ImageArtifact):
 COARSE_KEYS = ("coarse_width", "coarse_max_steps", "max_rotation_deg")
 
 
+def _camera_data(model: SparseModel, name: str) -> dict:
+    """A registered view's K, distortion and pose as planner data (plain lists)."""
+    i = list(model.names).index(name)
+    dist = np.asarray(model.dist)[i].tolist() if len(model.dist) else None
+    return {"K": np.asarray(model.K[i], np.float64).tolist(), "dist": dist,
+            "cam_from_world": np.asarray(model.cam_from_world[i], np.float64).tolist()}  # fmt: skip
+
+
+def _view_of(camera: dict, image: ImageArtifact):
+    """(rgb undistorted, K, cam_from_world) of a view from its :func:`_camera_data`."""
+    K = np.asarray(camera["K"], np.float64)
+    dist = np.asarray(camera["dist"], np.float64) if camera["dist"] is not None else None
+    return undistort_rgb(np.asarray(image.rgb), K, dist), K, np.asarray(camera["cam_from_world"])
+
+
 @task("views.coarse_depth", version=VERSION["coarse"], reads=COARSE_KEYS)
-def _coarse_task(params, ref: ImageArtifact, neighbours: list, model: SparseModel) -> DepthMap:
+def _coarse_task(params, ref: ImageArtifact, neighbours: list) -> DepthMap:
     """One grid view's depth on the coarse pass; planner data: ``depth_min`` / ``depth_max``
-    (the view's z range), ``matching`` (the matching values)."""
+    (the view's z range), ``matching`` (the matching values), ``cameras`` (name -> K,
+    distortion and pose of the view and its neighbours, from the SfM model: reading the model
+    itself took 0.12 s of each task's 0.24)."""
     width = int(params["coarse_width"])
     if width < 16:
         raise InputError(f"views.coarse_width={width}: expected at least 16 pixels")
-    rgb, K, pose = _view(model, ref)
+    cameras = params["cameras"]
+    rgb, K, pose = _view_of(cameras[ref.name], ref)
     rgb_c, K_c = coarse_view(rgb, K, width)
     nbs = []
     for im in neighbours:
-        n_rgb, n_K, n_pose = _view(model, im)
+        n_rgb, n_K, n_pose = _view_of(cameras[im.name], im)
         n_rgb_c, n_K_c = coarse_view(n_rgb, n_K, width)
         nbs.append((n_rgb_c, n_K_c, n_pose))
     p = {**params["matching"], "max_rotation_deg": params["max_rotation_deg"]}
@@ -163,7 +181,7 @@ def _coarse_task(params, ref: ImageArtifact, neighbours: list, model: SparseMode
         K=K_c,
         cam_from_world=pose,
         sources=[im.name for im in neighbours],
-        units="m" if model.metric else "model",
+        units=str(params["units"]),
         method="multibaseline-coarse",
     )
 
@@ -331,12 +349,14 @@ def plan_array_views(cfg: dict, g) -> ViewsOutput:
                     "depth range (too few SfM points)"
                 )
             per_view[name] = {
-                "params": {"depth_min": near, "depth_max": far, "matching": MATCHING_DEFAULTS},
-                "inputs": {
-                    "ref": images[name],
-                    "neighbours": [images[n] for n in nbs],
-                    "model": model_node,
+                "params": {
+                    "depth_min": near,
+                    "depth_max": far,
+                    "matching": MATCHING_DEFAULTS,
+                    "cameras": {n: _camera_data(model, n) for n in [name, *nbs]},
+                    "units": "m" if model.metric else "model",
                 },  # fmt: skip
+                "inputs": {"ref": images[name], "neighbours": [images[n] for n in nbs]},
                 "describes": f"view {name} at {cfg['coarse_width']} px wide",
             }
         coarse = g.map(_coarse_task, per_view)
