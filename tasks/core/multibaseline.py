@@ -310,16 +310,8 @@ def inverse_depths(near: float, far: float, px_per_rho_max: float, params) -> np
 
 
 def _aggregate(costs: dict[str, list[np.ndarray]], mode: str, w: int) -> np.ndarray:
-    """(H, W) window cost of one hypothesis from the neighbours' pixel costs by side."""
-    if mode == "best_half":
-        flat = [c for cs in costs.values() for c in cs]
-        every = np.empty((len(flat), *flat[0].shape), np.float32)
-        for i, c in enumerate(flat):  # the window costs, written in place
-            cv2.boxFilter(c, -1, (w, w), dst=every[i], normalize=True,
-                          borderType=cv2.BORDER_REFLECT)  # fmt: skip
-        k = max(1, (len(every) + 1) // 2)
-        # sorting networks: np.partition strides across planes
-        return lowest_sorted(every, k).mean(axis=0)
+    """(H, W) window cost of one hypothesis from the neighbours' pixel costs by side, for the
+    modes ``all`` and ``sides`` (``best_half``: :func:`cost_volume` itself)."""
     if mode == "all":
         every = [c for cs in costs.values() for c in cs]
         return _box(sum(every[1:], every[0].copy()) / np.float32(len(every)), w)
@@ -352,7 +344,9 @@ def cost_volume(
     gw, tr = float(params["gradient_weight"]), float(params["truncate"])
     volume = np.empty((len(rho), h, w), np.float32)
     if mode == "best_half":
-        # into buffers allocated once (fresh 1-4 MB arrays per step cost a fifth of the time)
+        # the window costs of every neighbour, then the mean of the best half; into buffers
+        # allocated once (alone, one neighbour's step took 3.6-4.8 ms so against 4.4-5.2 ms
+        # with fresh 1-4 MB arrays)
         every = np.empty((len(neighbours), h, w), np.float32)
         warped = np.empty((h, w, 3), np.float32)
         cost = np.empty((h, w), np.float32)

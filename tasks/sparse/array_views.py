@@ -116,20 +116,6 @@ class ArrayChoice(Artifact, stored_as="array_choice"):
     thumbnails: np.ndarray = field(default_factory=lambda: np.zeros((0, 1, 1, 3), np.uint8))
 
 
-def _view(model: SparseModel, image: ImageArtifact):
-    """(rgb undistorted, K, cam_from_world) of a registered view."""
-    names = list(model.names)
-    if image.name not in names or not model.registered[names.index(image.name)]:
-        raise InputError(f"views=array: view {image.name} is not registered by sfm")
-    i = names.index(image.name)
-    K = np.asarray(model.K[i], np.float64)
-    dist = np.asarray(model.dist)[i] if len(model.dist) else None
-    return undistort_rgb(np.asarray(image.rgb), K, dist), K, np.asarray(model.cam_from_world[i])
-
-
-COARSE_KEYS = ("coarse_width", "coarse_max_steps", "max_rotation_deg")
-
-
 def _camera_data(model: SparseModel, name: str) -> dict:
     """A registered view's K, distortion and pose as planner data (plain lists)."""
     i = list(model.names).index(name)
@@ -143,6 +129,17 @@ def _view_of(camera: dict, image: ImageArtifact):
     K = np.asarray(camera["K"], np.float64)
     dist = np.asarray(camera["dist"], np.float64) if camera["dist"] is not None else None
     return undistort_rgb(np.asarray(image.rgb), K, dist), K, np.asarray(camera["cam_from_world"])
+
+
+def _view(model: SparseModel, image: ImageArtifact):
+    """(rgb undistorted, K, cam_from_world) of a registered view."""
+    names = list(model.names)
+    if image.name not in names or not model.registered[names.index(image.name)]:
+        raise InputError(f"views=array: view {image.name} is not registered by sfm")
+    return _view_of(_camera_data(model, image.name), image)
+
+
+COARSE_KEYS = ("coarse_width", "coarse_max_steps", "max_rotation_deg")
 
 
 @task("views.coarse_depth", version=VERSION["coarse"], reads=COARSE_KEYS)
