@@ -3,9 +3,8 @@ adaptively, multi-baseline depth, fusion, Poisson, MRF texture) with its 4 held-
 synthesised from the chosen views' colour and depth (``synthesize=dibr``, then
 ``synthesize=mpi`` and the rendered depth, each recomputing only the synthesis) and a novel
 camera path, at 160 x 120 so that CI can afford it.  At 640 x 480 the preset measured DIBR
-29.80 dB / SSIM 0.945 (coverage 0.53), MPI 29.60 dB / 0.939, the textured mesh 29.25 dB;
-with all 25 views (``views=default``) DIBR 31.34 dB (README); here 28.09 dB, 28.06 dB and
-27.12 dB."""
+31.09 dB / SSIM 0.961 (coverage 0.52), MPI 30.86 dB / 0.955, the textured mesh 28.58 dB;
+with all 25 views DIBR 32.19 dB (README)."""
 
 from __future__ import annotations
 

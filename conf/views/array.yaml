@@ -1,7 +1,7 @@
 # View selection for a camera array (dataset=array or any rectified grid of views): choose the
-# grid views the dense stages use.  choice=adaptive: a coarse pass of every grid view's depth
-# (views.coarse_width px wide), then from the corners add the view the chosen ones predict
-# worst (DIBR, RMS grey levels) until views.n views or every other view within views.tol;
+# grid views the dense stages use.  choice=adaptive: on the grid views views.coarse_width px
+# wide, from the corners add the view the chosen ones predict worst (DIBR from the chosen
+# views' coarse depth, RMS grey levels) until views.n views or every other view within views.tol;
 # choice=fixed: the published patterns of views.n = 4 (corners), 7, 11 or all views.
 # Pictures views/choice.png, views/choice.json; views.selected in metrics.json.
 #   python -m pipeline +experiment=array views.n=7

@@ -4,15 +4,16 @@ The all-views result of an array reproduces each of its views; a subset reproduc
 left out only as well as the view can be synthesised from the subset's colour and depth.  So
 the distance between the result from n views and the result from all of them is measured, on
 a coarse pass, as the error of every left-out view synthesised from the chosen ones by
-:func:`tasks.core.warp.dibr`: the RMS RGB difference over the view's pixels of known depth
-(the distance PSNR measures), the pixels no chosen view sees counted with their hole-filled
-colour (so a view whose content the subset misses scores badly).
+:func:`tasks.core.warp.dibr`: the RMS RGB difference over all the view's pixels (the distance
+PSNR measures), the pixels no chosen view sees counted with their hole-filled colour (so a
+view whose content the subset misses scores badly).
 
 :func:`choose_views` is greedy: it starts from the grid's four corners (the widest baselines
 a subset of four has; on a flat, fully visible scene they predict every other view), then
 adds the view predicted worst, until ``n_max`` views are chosen or every left-out view is
-predicted within ``tol`` grey levels RMS.  Hand-written: no library chooses views this way; the
-synthesis is :mod:`tasks.core.warp`'s.
+predicted within ``tol`` grey levels RMS.  Only the chosen views' depth is needed (a left-out
+view is compared by its colour alone), so it asks for a view's depth once it chooses the view.
+Hand-written: no library chooses views this way; the synthesis is :mod:`tasks.core.warp`'s.
 """
 
 from __future__ import annotations
@@ -133,16 +134,15 @@ def corner_views(grid_rc: dict[str, tuple[int, int]]) -> list[str]:
 def prediction_error(
     chosen: Sequence[Source], view: Source, depth_tol: float = 0.02, n_sources: int = 0
 ) -> float:
-    """RMS RGB difference (grey levels, 0..255) between ``view`` and its synthesis from
-    ``chosen`` (holes filled; from the ``n_sources`` nearest of them, 0: all), over the pixels
-    of ``view`` whose depth is known."""
+    """RMS RGB difference (grey levels, 0..255) over all pixels of ``view`` between its
+    colour and its synthesis from ``chosen`` (holes filled; from the ``n_sources`` nearest of
+    them, 0: all).  ``view``'s own depth is not used."""
     rgb = np.asarray(view.rgb)
     h, w = rgb.shape[:2]
     srcs = nearest(chosen, view, n_sources) if n_sources > 0 else list(chosen)
     out = dibr(srcs, view.K_image, view.cam_from_world, w, h, depth_tol=depth_tol)
-    known = np.isfinite(np.asarray(view.depth_z_m)) if view.depth_z_m.shape == (h, w) else None
     sq = ((out.rgb.astype(np.float32) - rgb.astype(np.float32)) ** 2).mean(axis=2)
-    return float(np.sqrt(sq[known].mean() if known is not None and known.any() else sq.mean()))
+    return float(np.sqrt(sq.mean()))
 
 
 def choose_views(
@@ -153,20 +153,26 @@ def choose_views(
     depth_tol: float = 0.02,
     n_sources: int = 0,
     progress=None,
+    source_of=None,
 ) -> tuple[list[str], list[dict]]:
     """Greedy adaptive choice (module doc).
 
-    ``views``: every grid view's (coarse) colour, depth, K and pose; ``grid_rc``: its (row,
-    column) on the grid; ``n_sources``: each left-out view is synthesised from its nearest
-    this many chosen views (0: all of them; the synthesis stage takes 4); ``progress``: a
-    callable given a line per step.  Returns ``(chosen names, history)``; ``history[k]``: the chosen
-    views after step k, the worst-predicted left-out view and its error, the mean error, and
-    every left-out view's error (``errors``).
+    ``views``: every grid view's (coarse) colour, K and pose (a left-out view's depth is not
+    read); ``grid_rc``: its (row, column) on the grid; ``n_sources``: each left-out view is
+    synthesised from its nearest this many chosen views (0: all of them; the synthesis stage
+    takes 4); ``progress``: a callable given a line per step; ``source_of``: name -> the view
+    as a synthesis source with its depth, called once per view as it is chosen (None: the
+    view of ``views`` as it is, its depth given).  Returns ``(chosen names, history)``;
+    ``history[k]``: the chosen views after step k, the worst-predicted left-out view and its
+    error, the mean error, and every left-out view's error (``errors``).
     """
     names = list(views)
     if n_max < 1:
         raise ValueError(f"{n_max=}: at least one view must be chosen")
+    if source_of is None:
+        source_of = views.__getitem__
     chosen = [n for n in corner_views({n: grid_rc[n] for n in names})][: int(n_max)]
+    sources = {n: source_of(n) for n in chosen}
     history = []
     while True:
         rest = [n for n in names if n not in chosen]
@@ -174,7 +180,7 @@ def choose_views(
             history.append({"chosen": list(chosen), "worst": None, "worst_error": 0.0,
                             "mean_error": 0.0})  # fmt: skip
             break
-        errors = {n: prediction_error([views[c] for c in chosen], views[n], depth_tol,
+        errors = {n: prediction_error([sources[c] for c in chosen], views[n], depth_tol,
                                       n_sources) for n in rest}  # fmt: skip
         worst = max(rest, key=lambda n: (errors[n], n))
         history.append({"chosen": list(chosen), "worst": worst, "worst_error": errors[worst],
@@ -185,4 +191,5 @@ def choose_views(
         if errors[worst] <= tol or len(chosen) >= n_max:
             break
         chosen.append(worst)
+        sources[worst] = source_of(worst)
     return chosen, history

@@ -6,15 +6,15 @@ question is how few of them reproduce the result of all 25.  This option chooses
 subset is the chosen views, so that densify, fuse, mesh, texture and synthesize use those
 alone (the held-out views of ``views.holdout`` stay out, as with ``views=default``):
 
-* ``adaptive``: a coarse pass computes every grid view's depth at ``coarse_width`` pixels wide
-  (task ``views.coarse_depth[<view>]``: the multi-baseline matching of
-  :mod:`tasks.core.multibaseline` along its rows and columns, ``coarse_max_steps`` grid steps
-  each way), then ``views.choose`` runs :func:`tasks.core.array_selection.choose_views`: from
-  the grid's corners, add the view that the chosen ones predict worst (DIBR from its
-  ``n_sources`` nearest chosen views, RMS over its pixels of known depth, grey levels) until
-  ``n`` views are chosen or every left-out view is predicted within ``tol``.  The distance
-  between the result from n views and from all of them is thus the synthesis error of the
-  left-out views, which all-views results reproduce exactly;
+* ``adaptive``: ``views.choose`` runs :func:`tasks.core.array_selection.choose_views` on
+  every grid view at ``coarse_width`` pixels wide: from the grid's corners, add the view that
+  the chosen ones predict worst (DIBR from its ``n_sources`` nearest chosen views, RMS over
+  its pixels, grey levels) until ``n`` views are chosen or every left-out view is predicted
+  within ``tol``.  A chosen view's coarse depth is the multi-baseline matching of
+  :mod:`tasks.core.multibaseline` along its rows and columns (``coarse_max_steps`` grid steps
+  each way), computed in the task when the view is chosen.  The distance between the result
+  from n views and from all of them is thus the synthesis error of the left-out views, which
+  all-views results reproduce exactly;
 * ``fixed``: the published patterns (:func:`tasks.core.array_selection.fixed_pattern`): 4
   corners; 7 (corners, centre, middle of the outer columns); 11; every view.
 
@@ -30,7 +30,7 @@ grid with the chosen views framed), ``views.select`` over the chosen views (the 
 ranking, depth ranges and region of interest of ``views=default``) and metrics
 ``views.selected`` (count), ``views.candidates``, and for ``adaptive``
 ``views.adaptive.worst_error`` / ``views.adaptive.mean_error`` (grey levels RMS at the end)
-and ``views.adaptive.seconds`` (the choice itself, without the coarse pass).
+and ``views.adaptive.seconds`` (the choice with its coarse pass, without reading the images).
 """
 
 from __future__ import annotations
@@ -54,7 +54,6 @@ from tasks.core.array_selection import (
 )
 from tasks.core.artifacts import (
     DatasetMeta,
-    DepthMap,
     ImageArtifact,
     InputError,
     SparseModel,
@@ -88,7 +87,7 @@ ARRAY_PARAMS: dict = {
 }
 CHOICES = ("adaptive", "fixed")
 
-VERSION = {"coarse": "2", "choose": "1", "select": "1", "metrics": "1"}
+VERSION = {"choose": "2", "pattern": "1", "select": "1", "metrics": "1"}
 
 ArrayViewsConfig = schema(
     "ArrayViewsConfig",
@@ -131,72 +130,49 @@ def _view_of(camera: dict, image: ImageArtifact):
     return undistort_rgb(np.asarray(image.rgb), K, dist), K, np.asarray(camera["cam_from_world"])
 
 
-def _view(model: SparseModel, image: ImageArtifact):
-    """(rgb undistorted, K, cam_from_world) of a registered view."""
-    names = list(model.names)
-    if image.name not in names or not model.registered[names.index(image.name)]:
-        raise InputError(f"views=array: view {image.name} is not registered by sfm")
-    return _view_of(_camera_data(model, image.name), image)
+CHOOSE_KEYS = ("choice", "n", "tol", "n_sources", "depth_tol", "coarse_width",
+               "coarse_max_steps", "max_rotation_deg")  # fmt: skip
 
 
-COARSE_KEYS = ("coarse_width", "coarse_max_steps", "max_rotation_deg")
+def coarse_depth(name: str, thumbs: dict, params) -> np.ndarray:
+    """(h, w) float32 depth of grid view ``name`` on the coarse pass: the multi-baseline
+    matching of :mod:`tasks.core.multibaseline` over ``thumbs`` (name -> (rgb, K, pose) at
+    the coarse width) of its neighbours ``params["neighbours"][name]``, in its depth range
+    ``params["ranges"][name]``."""
+    rgb, K, pose = thumbs[name]
+    nbs = [str(n) for n in params["neighbours"][name]]
+    near, far = params["ranges"][name]
+    p = {**params["matching"], "max_rotation_deg": params["max_rotation_deg"]}
+    depth, _, _, _ = array_inverse_depth(rgb, K, pose, [thumbs[n] for n in nbs], float(near),
+                                         float(far), p, names=[name, *nbs])  # fmt: skip
+    return depth
 
 
-@task("views.coarse_depth", version=VERSION["coarse"], reads=COARSE_KEYS)
-def _coarse_task(params, ref: ImageArtifact, neighbours: list) -> DepthMap:
-    """One grid view's depth on the coarse pass; planner data: ``depth_min`` / ``depth_max``
-    (the view's z range), ``matching`` (the matching values), ``cameras`` (name -> K,
-    distortion and pose of the view and its neighbours, from the SfM model: reading the model
-    itself took 0.12 s of each task's 0.24)."""
+@task("views.choose", version=VERSION["choose"], reads=CHOOSE_KEYS)
+def _choose_task(params, images: list) -> ArrayChoice:
+    """The adaptive choice over the candidates, with its coarse pass; planner data: ``grid``,
+    ``cameras`` (name -> K, distortion and pose from the SfM model), ``neighbours`` (name ->
+    the views it is matched with on the coarse pass), ``ranges`` (name -> its depth range),
+    ``matching`` (the matching values).  A view's coarse depth is computed when it is chosen:
+    the others are compared by their colour alone (one task, not one per view, because
+    reading a stored image costs 0.02-0.05 s whatever its size: 25 coarse tasks reading
+    their 5 to 9 views each took 4.3 s, their matching 2 s)."""
+    t0 = time.perf_counter()
     width = int(params["coarse_width"])
     if width < 16:
         raise InputError(f"views.coarse_width={width}: expected at least 16 pixels")
     cameras = params["cameras"]
-    rgb, K, pose = _view_of(cameras[ref.name], ref)
-    rgb_c, K_c = coarse_view(rgb, K, width)
-    nbs = []
-    for im in neighbours:
-        n_rgb, n_K, n_pose = _view_of(cameras[im.name], im)
-        n_rgb_c, n_K_c = coarse_view(n_rgb, n_K, width)
-        nbs.append((n_rgb_c, n_K_c, n_pose))
-    p = {**params["matching"], "max_rotation_deg": params["max_rotation_deg"]}
-    depth, conf, _, _ = array_inverse_depth(
-        rgb_c,
-        K_c,
-        pose,
-        nbs,
-        params["depth_min"],
-        params["depth_max"],
-        p,
-        names=[ref.name] + [im.name for im in neighbours],
-    )
-    return DepthMap(
-        name=ref.name,
-        depth_z_m=depth,
-        confidence=conf,
-        normals_cam=np.zeros((*depth.shape, 3), np.float32),
-        K=K_c,
-        cam_from_world=pose,
-        sources=[im.name for im in neighbours],
-        units=str(params["units"]),
-        method="multibaseline-coarse",
-    )
+    thumbs, views = {}, {}
+    for im in images:
+        rgb, K, pose = _view_of(cameras[im.name], im)
+        rgb_c, K_c = coarse_view(rgb, K, width)
+        thumbs[im.name] = (rgb_c, K_c, pose)
+        views[im.name] = Source(im.name, rgb_c, K_c, np.zeros((0, 0), np.float32), K_c, pose)
 
+    def source_of(name: str) -> Source:
+        rgb_c, K_c, pose = thumbs[name]
+        return Source(name, rgb_c, K_c, coarse_depth(name, thumbs, params), K_c, pose)
 
-CHOOSE_KEYS = ("choice", "n", "tol", "n_sources", "depth_tol")
-
-
-@task("views.choose", version=VERSION["choose"], reads=CHOOSE_KEYS)
-def _choose_task(params, images: list, depths: list, model: SparseModel) -> ArrayChoice:
-    """The adaptive choice over the candidates (planner data: ``grid``)."""
-    t0 = time.perf_counter()
-    views = {}
-    for im, dm in zip(images, depths):
-        rgb, K, _ = _view(model, im)
-        w = np.asarray(dm.depth_z_m).shape[1]
-        rgb_c, K_c = coarse_view(rgb, K, w)
-        depth = np.asarray(dm.depth_z_m)
-        views[im.name] = Source(im.name, rgb_c, K_c, depth, K_c, dm.cam_from_world)
     grid_rc = {name: (int(r), int(c)) for name, r, c in params["grid"]}
     chosen, history = choose_views(
         views,
@@ -206,19 +182,20 @@ def _choose_task(params, images: list, depths: list, model: SparseModel) -> Arra
         depth_tol=float(params["depth_tol"]),
         n_sources=int(params["n_sources"]),
         progress=lambda line: log.info("views.choose: %s", line),
+        source_of=source_of,
     )
-    thumbs = np.stack([views[name].rgb for name, _, _ in params["grid"]]).astype(np.uint8)
+    thumbnails = np.stack([thumbs[name][0] for name, _, _ in params["grid"]]).astype(np.uint8)
     return ArrayChoice(
         choice="adaptive",
         chosen=chosen,
         grid=params["grid"],
         history=history,
         seconds=time.perf_counter() - t0,
-        thumbnails=thumbs,
+        thumbnails=thumbnails,
     )
 
 
-@task("views.pattern", version=VERSION["choose"], reads=("choice", "n"))
+@task("views.pattern", version=VERSION["pattern"], reads=("choice", "n"))
 def _pattern_task(params) -> ArrayChoice:
     """A fixed pattern of the grid (planner data: ``grid``)."""
     grid_rc = {name: (int(r), int(c)) for name, r, c in params["grid"]}
@@ -335,7 +312,7 @@ def plan_array_views(cfg: dict, g) -> ViewsOutput:
             },
         )
         index = {n: i for i, n in enumerate(sel.names)}
-        per_view = {}
+        neighbours, ranges = {}, {}
         for name, _, _ in grid:
             nbs = [n for n, _, _ in found.get(name, [])]
             near, far = float(sel.depth_min_m[index[name]]), float(sel.depth_max_m[index[name]])
@@ -345,28 +322,19 @@ def plan_array_views(cfg: dict, g) -> ViewsOutput:
                     f"columns within views.coarse_max_steps={cfg['coarse_max_steps']}, or no "
                     "depth range (too few SfM points)"
                 )
-            per_view[name] = {
-                "params": {
-                    "depth_min": near,
-                    "depth_max": far,
-                    "matching": MATCHING_DEFAULTS,
-                    "cameras": {n: _camera_data(model, n) for n in [name, *nbs]},
-                    "units": "m" if model.metric else "model",
-                },  # fmt: skip
-                "inputs": {"ref": images[name], "neighbours": [images[n] for n in nbs]},
-                "describes": f"view {name} at {cfg['coarse_width']} px wide",
-            }
-        coarse = g.map(_coarse_task, per_view)
+            neighbours[name], ranges[name] = nbs, [near, far]
         choice_node = g.task(
             _choose_task,
-            params={"grid": grid},
-            inputs={
-                "images": [images[n] for n, _, _ in grid],
-                "depths": [coarse[n] for n, _, _ in grid],
-                "model": model_node,
+            params={
+                "grid": grid,
+                "cameras": {n: _camera_data(model, n) for n, _, _ in grid},
+                "neighbours": neighbours,
+                "ranges": ranges,
+                "matching": MATCHING_DEFAULTS,
             },
+            inputs={"images": [images[n] for n, _, _ in grid]},
             exports=export_choice,
-            describes=f"{len(grid)} coarse depth maps",
+            describes=f"{len(grid)} grid views at {cfg['coarse_width']} px wide",
         )
     selection = g.task(
         _array_select_task,
