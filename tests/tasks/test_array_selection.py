@@ -14,6 +14,7 @@ from tasks.core.array_selection import (
     prediction_error,
 )
 from tasks.core.artifacts import InputError
+from tasks.core.warp import Source
 from tests.tasks import test_warp as tw
 
 STEP_M = 0.04
@@ -117,3 +118,21 @@ def test_coarse_view_keeps_pixel_centres():
     assert np.allclose(u_small + 0.5, (u_full + 0.5) / 4.0)
     same, K3 = coarse_view(rgb, K, 640)
     assert same is rgb and np.allclose(K3, K)
+
+
+def test_only_the_chosen_views_depth_is_asked_for():
+    """The choice reads a view's depth once it chooses the view (the coarse matching is the
+    cost), and a left-out view by its colour alone: the same choice as with every depth
+    given."""
+    views, rc = grid_views(WINDOW)
+    asked = []
+
+    def source_of(name):
+        asked.append(name)
+        return views[name]
+
+    colour_only = {n: Source(v.name, v.rgb, v.K_image, np.zeros((0, 0), np.float32),
+                                v.K_depth, v.cam_from_world) for n, v in views.items()}  # fmt: skip
+    chosen, history = choose_views(colour_only, rc, n_max=7, tol=0.0, source_of=source_of)
+    assert asked == chosen and len(chosen) == 7
+    assert (chosen, history) == choose_views(views, rc, n_max=7, tol=0.0)
