@@ -7,6 +7,11 @@ unknown; world points in metres).  Used by the next-frame prediction (``future``
 
 From frames A (earlier) and B (later) with depth and poses:
 
+0. **The poses made consistent** (:func:`align_earlier`): estimated trajectories (an RGB-D
+   system's, SLAM's) carry errors, e.g. where two of their fragments meet, and a static scene
+   then seems to move between A and B as a whole.  A's pose re-estimated from B's points and
+   their optical-flow partners in A (RANSAC PnP) is taken instead of the given one where it
+   reprojects clearly more of the frame (most of a frame is static; what moves is the rest).
 1. **Scene flow** (:func:`scene_flow`): dense optical flow from B to A (OpenCV's DIS, on the
    grey images) pairs every pixel of B with one of A; both are lifted by their own depth to
    world points, X_B and X_A.  Where nothing moved X_B = X_A up to depth noise and flow
@@ -240,6 +245,86 @@ def fit_rigid(
     return M, best
 
 
+@dataclass(frozen=True)
+class Alignment:
+    """:func:`align_earlier`'s result: ``frame`` A with its camera corrected (or A itself);
+    ``motion`` (4, 4) the world-frame correction of A's points (identity when none);
+    ``static_share`` / ``aligned_share``: the share of B's pixels of known depth whose flow
+    partner in A the given pose, and the re-estimated one, reproject within ``max_px``;
+    ``applied``."""
+
+    frame: Frame
+    motion: np.ndarray
+    static_share: float
+    aligned_share: float
+    applied: bool
+
+
+def align_earlier(
+    a: Frame,
+    b: Frame,
+    flow_ba: np.ndarray,
+    max_px: float = 2.0,
+    min_share: float = 0.5,
+    margin: float = 0.15,
+    max_points: int = 20000,
+    seed: int = 0,
+) -> Alignment:
+    """A's camera re-estimated from B's points and their optical-flow partners in A.
+
+    B's pixels of known depth, lifted to the world by B's depth and pose, and their partners
+    in A (``flow_ba``; up to ``max_points`` of them) give A's pose by RANSAC PnP (OpenCV
+    ``solvePnPRansac``, started at the given pose, inliers within ``max_px``).  Where the new
+    pose reprojects at least ``min_share`` of them within ``max_px`` and ``margin`` more
+    than the given pose does, the given poses are taken to be off and A's camera is the new
+    one (what moves is then found relative to the static scene); otherwise A is kept.
+
+    In the image, not in 3D: two frames a few centimetres apart see a depth error of B's as a
+    small shift in A, so a noisy depth map (a plane sweep's) does not pass for a pose error,
+    where a pose error of a centimetre or a fraction of a degree shifts every pixel."""
+    import cv2
+
+    h, w = b.depth_z_m.shape
+    z = np.asarray(b.depth_z_m, np.float64)
+    Xb = backproject_map(b.depth_z_m, b.K, b.cam_from_world).reshape(-1, 3)
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    ua, va = (u + flow_ba[..., 0]).ravel(), (v + flow_ba[..., 1]).ravel()
+    inside = (ua >= -0.5) & (ua <= w - 0.5) & (va >= -0.5) & (va <= h - 0.5)
+    valid = np.isfinite(Xb).all(axis=1) & np.isfinite(z.ravel()) & inside
+    identity = np.eye(4)
+    if valid.sum() < 100:
+        return Alignment(a, identity, 0.0, 0.0, False)
+    idx = np.flatnonzero(valid)
+    if len(idx) > max_points:
+        idx = np.sort(np.random.default_rng(seed).choice(idx, max_points, replace=False))
+    X, uv = Xb[idx], np.stack([ua[idx], va[idx]], axis=1)
+    K = np.asarray(a.K, np.float64)
+    given = check_pose(a.cam_from_world)
+
+    def share(pose: np.ndarray) -> float:
+        pu, pv, pz = project_uvz(K, pose, X)
+        err = np.hypot(pu - uv[:, 0], pv - uv[:, 1])
+        return float(np.mean((pz > 0) & (err < max_px)))
+
+    static_share = share(given)
+    rvec, _ = cv2.Rodrigues(np.ascontiguousarray(given[:, :3]))
+    tvec = given[:, 3].reshape(3, 1).copy()
+    cv2.setRNGSeed(int(seed))
+    ok, rvec, tvec, _ = cv2.solvePnPRansac(
+        X, uv, K, None, rvec, tvec, useExtrinsicGuess=True, iterationsCount=200,
+        reprojectionError=float(max_px), confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE,
+    )  # fmt: skip
+    if not ok:
+        return Alignment(a, identity, static_share, 0.0, False)
+    pose = np.hstack([cv2.Rodrigues(rvec)[0], np.asarray(tvec, np.float64).reshape(3, 1)])
+    aligned_share = share(pose)
+    if aligned_share < min_share or aligned_share <= static_share + margin:
+        return Alignment(a, identity, static_share, aligned_share, False)
+    motion = np.linalg.inv(to_matrix(pose)) @ to_matrix(given)  # X_A' = M X_A
+    moved = Frame(a.name, a.rgb, a.depth_z_m, a.K, pose, a.time)
+    return Alignment(moved, motion, static_share, aligned_share, True)
+
+
 def extrapolate(motion: np.ndarray, dt_ab: float, dt: float) -> np.ndarray:
     """The (4, 4) motion over ``dt`` frames at the constant velocity of ``motion`` over
     ``dt_ab`` frames: exp((dt / dt_ab) log M) (a screw motion at constant speed)."""
@@ -411,6 +496,7 @@ def estimate_motions(
     flow_preset: str = "medium",
     seed: int = 0,
     static_fail: float = 0.8,
+    flows: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> list[SegmentMotion]:
     """The moving segments of B and their rigid motions from A (steps 1 to 5 of the module
     doc): connected regions the flow moves by more than the threshold where the static
@@ -419,9 +505,11 @@ def estimate_motions(
     than half of its correspondences is dropped (not one rigid body), and so is one whose
     motion moves its points (median) less than the moving threshold (flow or depth noise
     that passed the mask, not motion).  Segments that one motion explains alike are merged
-    (:func:`_merge_similar`)."""
-    flow_ba = dense_flow(b.rgb, a.rgb, flow_preset)
-    flow_ab = dense_flow(a.rgb, b.rgb, flow_preset)
+    (:func:`_merge_similar`).  ``flows``: the optical flows (B to A, A to B) when known
+    (:func:`dense_flow`), else computed."""
+    if flows is None:
+        flows = (dense_flow(b.rgb, a.rgb, flow_preset), dense_flow(a.rgb, b.rgb, flow_preset))
+    flow_ba, flow_ab = flows
     flowing, Xb, Xa = moving_mask(a, b, flow_ba, flow_ab, min_motion_m, rel_motion)
     valid = np.isfinite(Xa).all(axis=2) & np.isfinite(Xb).all(axis=2)
     grey_a, grey_b = _grey(a.rgb), _grey(b.rgb)

@@ -4,6 +4,9 @@ Frame-rate upsampling for teleoperation (``../shared/METHODS.md``, "Novel and fu
 from frames f(n - gap) and f(n) with their depth and camera poses, and the next camera pose
 T(n + 1), predict f(n + 1):
 
+0. where the poses are evidently off (an estimated trajectory's error: the whole static scene
+   seems to move between the frames), f(n - gap)'s camera re-estimated from f(n)'s points
+   and their optical flow (``align``, :func:`tasks.core.motion.align_earlier`);
 1. what moved between f(n - gap) and f(n): moving segments of f(n) and a rigid motion each,
    from depth and dense optical flow (:func:`tasks.core.motion.estimate_motions`; per
    *segment*, the stage knows no object identities);
@@ -38,7 +41,8 @@ prediction and both baselines.  Metrics (names in ``../shared/DESIGN.md``): ``fu
 ``future.ssim``, ``future.rmse``, ``future.moving.*``, ``future.hold.*``,
 ``future.hold.moving.*``, ``future.static.*``, ``future.static.moving.*`` (means over the
 predicted frames), per frame ``future.<frame>.*``, and ``future.frames``,
-``future.segments`` (mean moving segments found per frame), ``future.seconds`` (mean
+``future.segments`` (mean moving segments found per frame), ``future.aligned`` (the share of
+frames whose f(n - gap) camera was corrected, ``align``), ``future.seconds`` (mean
 prediction time per frame).  Pictures: ``future/<frame>.png`` (predicted | real | error, and
 below: static warp | hold | its error) and ``future/psnr.png`` (PSNR over the sequence).
 
@@ -72,7 +76,15 @@ from pipeline.taskdef import schema, task
 from tasks.core.evaluation import side_by_side
 from tasks.core.geometry import backproject_map, check_pose, project_uvz, rotation_angle_deg
 from tasks.core.image import write_picture
-from tasks.core.motion import Frame, estimate_motions, extrapolate, extrapolate_about, to_matrix
+from tasks.core.motion import (
+    Frame,
+    align_earlier,
+    dense_flow,
+    estimate_motions,
+    extrapolate,
+    extrapolate_about,
+    to_matrix,
+)
 from tasks.core.outputs import FutureOutput
 from tasks.core.warp import (
     Source,
@@ -95,6 +107,9 @@ DEFAULT_PARAMS: dict = {
     "gap": 2,  # f(n + 1) is predicted from f(n - gap) and f(n)
     "fill_depth": True,  # unknown depth filled from its surroundings (push-pull) first
     "motion": True,  # false: no motion estimated (the prediction is the static warp + fill)
+    # f(n - gap)'s camera re-estimated from f(n)'s points and the flow where the poses are evidently
+    # off (an estimated trajectory's error), so that a static scene does not seem to move
+    "align": True,
     # constant velocity of: centroid (each segment's centroid moves at constant velocity, the
     # segment turns at constant angular velocity about it) | twist (a constant screw motion)
     "extrapolation": "centroid",
@@ -112,13 +127,13 @@ DEFAULT_PARAMS: dict = {
     "max_frames": 0,  # predict at most this many frames (the first ones); 0: all
 }
 PREDICT_KEYS = (
-    "depth", "gap", "fill_depth", "motion", "extrapolation", "n_planes", "min_alpha",
+    "depth", "gap", "fill_depth", "motion", "align", "extrapolation", "n_planes", "min_alpha",
     "depth_tol", "flow_preset", "min_motion_m", "rel_motion", "min_pixels",
     "ransac_threshold_m", "band_px",
 )  # fmt: skip
 SCORE_KEYS = ("ssim_window", "error_gain")
 DEPTHS = ("ground_truth", "depth_camera", "densify", "depth_align")
-VERSION = {"predict": "1", "score": "1", "metrics": "1"}
+VERSION = {"predict": "3", "score": "2", "metrics": "1"}
 
 
 # ------------------------------------------------------------------------------------------
@@ -200,17 +215,25 @@ class Prediction:
     static_covered: np.ndarray
     segments: list = field(default_factory=list)
     moving_mask: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool))
+    aligned: bool = False  # f(n - gap)'s camera corrected (:func:`tasks.core.motion.align_earlier`)
 
 
 def predict_frame(a: Frame, b: Frame, K, pose, time_c: float, width: int, height: int,
                   method: str, p: dict) -> Prediction:  # fmt: skip
-    """f at time ``time_c`` from frames ``a`` and ``b`` (module doc, steps 1 to 5)."""
+    """f at time ``time_c`` from frames ``a`` and ``b`` (module doc, steps 0 to 5)."""
     pose = check_pose(pose)
-    motions = []
+    motions, aligned, flows = [], False, None
+    if p["align"] or p["motion"]:
+        preset = str(p["flow_preset"])
+        flows = (dense_flow(b.rgb, a.rgb, preset), dense_flow(a.rgb, b.rgb, preset))
+    if p["align"]:
+        fit = align_earlier(a, b, flows[0])
+        a, aligned = fit.frame, fit.applied
     if p["motion"]:
         motions = estimate_motions(
             a, b, float(p["min_motion_m"]), float(p["rel_motion"]), int(p["min_pixels"]),
             float(p["ransac_threshold_m"]), int(p["band_px"]), str(p["flow_preset"]),
+            flows=flows,
         )  # fmt: skip
     dt_ab, dt = float(b.time - a.time), float(time_c - b.time)
     moving = np.zeros(b.depth_z_m.shape, bool)
@@ -246,7 +269,7 @@ def predict_frame(a: Frame, b: Frame, K, pose, time_c: float, width: int, height
                                                          p)], [0])  # fmt: skip
     else:  # nothing moved: the static warp is the first layer alone
         static_rgb, static_cov = composite([rendered[0]], [0])
-    return Prediction(rgb, covered, static_rgb, static_cov, segs, moving)
+    return Prediction(rgb, covered, static_rgb, static_cov, segs, moving, aligned)
 
 
 def _moved_in_a(a: Frame, b: Frame, motions: list) -> np.ndarray:
@@ -319,6 +342,7 @@ class FuturePrediction(Artifact, stored_as="future_prediction"):
     moving_mask: np.ndarray = _empty(0, 0, dtype=bool)  # f(n)'s pixels found moving
     segments: list = field(default_factory=list)
     seconds: float = 0.0  # the prediction itself (motion, layers, warps), not the reads
+    aligned: bool = False  # f(n - gap)'s camera re-estimated (tasks.core.motion.align_earlier)
 
 
 @dataclass
@@ -406,7 +430,7 @@ def _predict_task(params, a_view, a_depth, b_view, b_depth, target) -> FuturePre
     return FuturePrediction(
         name=str(params["target"]), inputs=[a.name, b.name], rgb=pred.rgb, covered=pred.covered,
         static_rgb=pred.static_rgb, hold_rgb=np.asarray(b.rgb), moving_mask=pred.moving_mask,
-        segments=pred.segments, seconds=float(seconds),
+        segments=pred.segments, seconds=float(seconds), aligned=bool(pred.aligned),
     )  # fmt: skip
 
 
@@ -434,6 +458,7 @@ def _score_task(params, prediction: FuturePrediction, real) -> FutureScore:
                 values[f"{prefix}moving.{k}"] = v
     values["coverage"] = float(np.mean(prediction.covered))
     values["segments"] = len(prediction.segments)
+    values["aligned"] = float(prediction.aligned)
     values["seconds"] = float(prediction.seconds)
     g, every = float(params["error_gain"]), np.ones(truth.shape[:2], bool)
     top = side_by_side(prediction.rgb, truth, every, g)  # predicted | real | error

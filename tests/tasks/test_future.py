@@ -136,3 +136,56 @@ def test_fit_rigid_ignores_outliers():
     M, inl = fit_rigid(X, Y, 0.01)
     assert np.allclose(M[:3, :3], R, atol=1e-9)
     assert inl[50:].all() and inl[:50].sum() < 5
+
+
+def _off(pose: np.ndarray, shift_m, angle_deg: float) -> np.ndarray:
+    """``pose`` (cam_from_world) with its camera moved by ``shift_m`` (camera frame) and turned
+    by ``angle_deg`` about its x axis: the error of an estimated trajectory."""
+    a = np.radians(angle_deg)
+    R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    out = np.eye(4)
+    out[:3] = pose
+    err = np.eye(4)
+    err[:3, :3], err[:3, 3] = R, -np.asarray(shift_m, float)
+    return (err @ out)[:3]
+
+
+def test_an_earlier_frame_off_its_pose_is_aligned_and_exact_poses_are_left_alone():
+    """f(0)'s pose 3 cm and 0.6 degrees off (the card sliding as before): f(0)'s camera
+    re-estimated from f(2)'s points and the flow is back within 5 mm and 0.1 degrees; with
+    the exact poses nothing is corrected, though the card moves."""
+    from tasks.core.motion import align_earlier, dense_flow
+
+    a, b = frame(0), frame(2)
+    flow = dense_flow(b.rgb, a.rgb)
+    exact = align_earlier(a, b, flow)
+    assert not exact.applied and exact.frame is a
+    wrong = Frame(a.name, a.rgb, a.depth_z_m, a.K, _off(a.cam_from_world, [0.03, 0.0, 0.0], 0.6),
+                  a.time)  # fmt: skip
+    fit = align_earlier(wrong, b, flow)
+    assert fit.applied and fit.aligned_share > fit.static_share + 0.3
+    true, got = camera(0), fit.frame.cam_from_world
+    centre = lambda p: -p[:, :3].T @ p[:, 3]  # noqa: E731
+    assert np.linalg.norm(centre(got) - centre(true)) < 5e-3  # measured 3.1 mm
+    cos = (np.trace(got[:, :3] @ true[:, :3].T) - 1) / 2
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 0.1
+
+
+def test_a_wrong_pose_is_no_motion_once_aligned():
+    """With f(0)'s pose off, without the alignment the whole wall seems to move (false
+    segments, the prediction far below the static warp); with it the card alone moves and the
+    prediction is as good as with the exact poses."""
+    a, b = frame(0), frame(2)
+    real, _, _ = trace(3)
+    wrong = Frame(a.name, a.rgb, a.depth_z_m, a.K, _off(a.cam_from_world, [0.03, 0.0, 0.0], 0.6),
+                  a.time)  # fmt: skip
+    exact = predict_frame(a, b, K, camera(3), 3.0, W, H, "mpi", PARAMS)
+    aligned = predict_frame(wrong, b, K, camera(3), 3.0, W, H, "mpi", PARAMS)
+    plain = predict_frame(wrong, b, K, camera(3), 3.0, W, H, "mpi", {**PARAMS, "align": False})
+    psnr = {k: scores(p.rgb, real, None, 7)["psnr_db"] for k, p in
+            (("exact", exact), ("aligned", aligned), ("plain", plain))}  # fmt: skip
+    print(psnr, len(exact.segments), len(aligned.segments), len(plain.segments))
+    assert aligned.aligned and not exact.aligned
+    assert len(aligned.segments) == len(exact.segments) == 1
+    assert abs(psnr["aligned"] - psnr["exact"]) < 0.3
+    assert psnr["aligned"] > psnr["plain"] + 1.0
