@@ -248,13 +248,11 @@ def fit_rigid(
 @dataclass(frozen=True)
 class Alignment:
     """:func:`align_earlier`'s result: ``frame`` A with its camera corrected (or A itself);
-    ``motion`` (4, 4) the world-frame correction of A's points (identity when none);
     ``static_share`` / ``aligned_share``: the share of B's pixels of known depth whose flow
     partner in A the given pose, and the re-estimated one, reproject within ``max_px``;
     ``applied``."""
 
     frame: Frame
-    motion: np.ndarray
     static_share: float
     aligned_share: float
     applied: bool
@@ -285,15 +283,13 @@ def align_earlier(
     import cv2
 
     h, w = b.depth_z_m.shape
-    z = np.asarray(b.depth_z_m, np.float64)
     Xb = backproject_map(b.depth_z_m, b.K, b.cam_from_world).reshape(-1, 3)
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     ua, va = (u + flow_ba[..., 0]).ravel(), (v + flow_ba[..., 1]).ravel()
     inside = (ua >= -0.5) & (ua <= w - 0.5) & (va >= -0.5) & (va <= h - 0.5)
-    valid = np.isfinite(Xb).all(axis=1) & np.isfinite(z.ravel()) & inside
-    identity = np.eye(4)
+    valid = np.isfinite(Xb).all(axis=1) & inside  # NaN where B's depth is unknown
     if valid.sum() < 100:
-        return Alignment(a, identity, 0.0, 0.0, False)
+        return Alignment(a, 0.0, 0.0, False)
     idx = np.flatnonzero(valid)
     if len(idx) > max_points:
         idx = np.sort(np.random.default_rng(seed).choice(idx, max_points, replace=False))
@@ -315,14 +311,13 @@ def align_earlier(
         reprojectionError=float(max_px), confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE,
     )  # fmt: skip
     if not ok:
-        return Alignment(a, identity, static_share, 0.0, False)
+        return Alignment(a, static_share, 0.0, False)
     pose = np.hstack([cv2.Rodrigues(rvec)[0], np.asarray(tvec, np.float64).reshape(3, 1)])
     aligned_share = share(pose)
     if aligned_share < min_share or aligned_share <= static_share + margin:
-        return Alignment(a, identity, static_share, aligned_share, False)
-    motion = np.linalg.inv(to_matrix(pose)) @ to_matrix(given)  # X_A' = M X_A
+        return Alignment(a, static_share, aligned_share, False)
     moved = Frame(a.name, a.rgb, a.depth_z_m, a.K, pose, a.time)
-    return Alignment(moved, motion, static_share, aligned_share, True)
+    return Alignment(moved, static_share, aligned_share, True)
 
 
 def extrapolate(motion: np.ndarray, dt_ab: float, dt: float) -> np.ndarray:

@@ -38,7 +38,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -134,17 +134,17 @@ CHOOSE_KEYS = ("choice", "n", "tol", "n_sources", "depth_tol", "coarse_width",
                "coarse_max_steps", "max_rotation_deg")  # fmt: skip
 
 
-def coarse_depth(name: str, thumbs: dict, params) -> np.ndarray:
+def coarse_depth(name: str, views: dict, params) -> np.ndarray:
     """(h, w) float32 depth of grid view ``name`` on the coarse pass: the multi-baseline
-    matching of :mod:`tasks.core.multibaseline` over ``thumbs`` (name -> (rgb, K, pose) at
-    the coarse width) of its neighbours ``params["neighbours"][name]``, in its depth range
-    ``params["ranges"][name]``."""
-    rgb, K, pose = thumbs[name]
+    matching of :mod:`tasks.core.multibaseline` over ``views`` (name -> its
+    :class:`~tasks.core.warp.Source` at the coarse width) of its neighbours
+    ``params["neighbours"][name]``, in its depth range ``params["ranges"][name]``."""
     nbs = [str(n) for n in params["neighbours"][name]]
     near, far = params["ranges"][name]
     p = {**params["matching"], "max_rotation_deg": params["max_rotation_deg"]}
-    depth, _, _, _ = array_inverse_depth(rgb, K, pose, [thumbs[n] for n in nbs], float(near),
-                                         float(far), p, names=[name, *nbs])  # fmt: skip
+    ref, *rest = ((v.rgb, v.K_image, v.cam_from_world) for v in (views[n] for n in [name, *nbs]))
+    depth, _, _, _ = array_inverse_depth(*ref, rest, float(near), float(far), p,
+                                         names=[name, *nbs])  # fmt: skip
     return depth
 
 
@@ -162,16 +162,14 @@ def _choose_task(params, images: list) -> ArrayChoice:
     if width < 16:
         raise InputError(f"views.coarse_width={width}: expected at least 16 pixels")
     cameras = params["cameras"]
-    thumbs, views = {}, {}
+    views = {}  # colour, K and pose at the coarse width; the depth once a view is chosen
     for im in images:
         rgb, K, pose = _view_of(cameras[im.name], im)
         rgb_c, K_c = coarse_view(rgb, K, width)
-        thumbs[im.name] = (rgb_c, K_c, pose)
         views[im.name] = Source(im.name, rgb_c, K_c, np.zeros((0, 0), np.float32), K_c, pose)
 
     def source_of(name: str) -> Source:
-        rgb_c, K_c, pose = thumbs[name]
-        return Source(name, rgb_c, K_c, coarse_depth(name, thumbs, params), K_c, pose)
+        return replace(views[name], depth_z_m=coarse_depth(name, views, params))
 
     grid_rc = {name: (int(r), int(c)) for name, r, c in params["grid"]}
     chosen, history = choose_views(
@@ -184,7 +182,7 @@ def _choose_task(params, images: list) -> ArrayChoice:
         progress=lambda line: log.info("views.choose: %s", line),
         source_of=source_of,
     )
-    thumbnails = np.stack([thumbs[name][0] for name, _, _ in params["grid"]]).astype(np.uint8)
+    thumbnails = np.stack([views[name].rgb for name, _, _ in params["grid"]]).astype(np.uint8)
     return ArrayChoice(
         choice="adaptive",
         chosen=chosen,

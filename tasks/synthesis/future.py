@@ -222,18 +222,17 @@ def predict_frame(a: Frame, b: Frame, K, pose, time_c: float, width: int, height
                   method: str, p: dict) -> Prediction:  # fmt: skip
     """f at time ``time_c`` from frames ``a`` and ``b`` (module doc, steps 0 to 5)."""
     pose = check_pose(pose)
-    motions, aligned, flows = [], False, None
-    if p["align"] or p["motion"]:
-        preset = str(p["flow_preset"])
-        flows = (dense_flow(b.rgb, a.rgb, preset), dense_flow(a.rgb, b.rgb, preset))
+    motions, aligned, preset = [], False, str(p["flow_preset"])
+    # the flow from f(n) to f(n - gap) serves both the alignment and the motion step
+    flow_ba = dense_flow(b.rgb, a.rgb, preset) if p["align"] or p["motion"] else None
     if p["align"]:
-        fit = align_earlier(a, b, flows[0])
+        fit = align_earlier(a, b, flow_ba)
         a, aligned = fit.frame, fit.applied
     if p["motion"]:
         motions = estimate_motions(
             a, b, float(p["min_motion_m"]), float(p["rel_motion"]), int(p["min_pixels"]),
-            float(p["ransac_threshold_m"]), int(p["band_px"]), str(p["flow_preset"]),
-            flows=flows,
+            float(p["ransac_threshold_m"]), int(p["band_px"]), preset,
+            flows=(flow_ba, dense_flow(a.rgb, b.rgb, preset)),
         )  # fmt: skip
     dt_ab, dt = float(b.time - a.time), float(time_c - b.time)
     moving = np.zeros(b.depth_z_m.shape, bool)
