@@ -27,7 +27,16 @@ T(n + 1), predict f(n + 1):
    T(n) M^-1: the moved points seen from there are where T(n) saw them before;
 5. the layers composited per pixel by depth (the nearest layer of f(n) that covers the pixel;
    f(n - gap)'s layer only where none does), the holes that remain filled from their
-   surroundings (push-pull, :func:`tasks.core.warp.fill_holes`).
+   surroundings (push-pull, :func:`tasks.core.warp.fill_holes`);
+6. where f(n)'s static layer and f(n - gap)'s both see a pixel, at depths within
+   ``depth_tol`` of each other, f(n - gap)'s colour mixed in with the weight ``blend``
+   exp(-(d / ``blend_sigma``)^2), d the two colours' mean absolute difference (grey levels):
+   two observations of one surface, whose resampling (an MPI's plane quantisation, the
+   bilinear fetch) and sensor errors are independent, averaged where they agree, f(n) alone
+   where they do not (a pose error, a reflection that moved, what moved).  On
+   livingroom1_micro (its 208 predicted frames) this took the prediction from level with the
+   static warp to ahead of it (README, "Moving scenes"); ``blend=0``: f(n - gap) fills holes
+   only.
 
 Baselines in the same task: ``hold`` repeats f(n) (what a teleoperation link shows until the
 next frame arrives), ``static`` warps the whole of f(n) to T(n + 1) as if nothing moved (the
@@ -115,7 +124,13 @@ DEFAULT_PARAMS: dict = {
     "extrapolation": "centroid",
     "n_planes": 32,  # mpi: planes per layer, uniform in inverse depth
     "min_alpha": 0.5,  # mpi: a layer covers a target pixel where its alpha reaches this
-    "depth_tol": 0.02,  # dibr: relative depth agreement of the backward colour fetch
+    # relative depth agreement: dibr's backward colour fetch, and the blend (step 6)
+    "depth_tol": 0.02,
+    # step 6: the largest weight of f(n - gap)'s colour where it and f(n)'s see one surface and
+    # agree (0: f(n - gap) only fills what f(n) does not see), and the colour difference
+    # (mean absolute, grey levels 0..255) at which that weight has fallen to 1/e of it
+    "blend": 0.35,
+    "blend_sigma": 12.0,
     "flow_preset": "medium",  # OpenCV DIS optical flow preset: ultrafast | fast | medium
     "min_motion_m": 0.005,  # a pixel moved: 3D displacement > this + rel_motion * depth
     "rel_motion": 0.005,
@@ -128,12 +143,12 @@ DEFAULT_PARAMS: dict = {
 }
 PREDICT_KEYS = (
     "depth", "gap", "fill_depth", "motion", "align", "extrapolation", "n_planes", "min_alpha",
-    "depth_tol", "flow_preset", "min_motion_m", "rel_motion", "min_pixels",
+    "depth_tol", "blend", "blend_sigma", "flow_preset", "min_motion_m", "rel_motion", "min_pixels",
     "ransac_threshold_m", "band_px",
 )  # fmt: skip
 SCORE_KEYS = ("ssim_window", "error_gain")
 DEPTHS = ("ground_truth", "depth_camera", "densify", "depth_align")
-VERSION = {"predict": "3", "score": "2", "metrics": "1"}
+VERSION = {"predict": "4", "score": "2", "metrics": "1"}
 
 
 # ------------------------------------------------------------------------------------------
@@ -183,21 +198,36 @@ def render_layer(layer: Layer, K, pose, width: int, height: int, method: str, p:
     return col.astype(np.float32), vis, np.where(vis, zt, np.nan).astype(np.float32)
 
 
-def composite(rendered: list, groups: list[int]):
+def composite(rendered: list, groups: list[int], blend: tuple | None = None):
     """Per pixel the nearest covering layer of the lowest group that covers it.
 
     ``rendered``: [(rgb, covered, depth)] as :func:`render_layer` gives; ``groups``: the
-    priority of each (0 first).  Returns ``(rgb (H, W, 3) uint8 holes filled, covered)``."""
+    priority of each (0 first); ``blend``: None, or ``(source, into, weight, sigma,
+    depth_tol)``: where layer ``into`` wins and layer ``source`` covers the pixel at a depth
+    within ``depth_tol`` (relative) of it, ``source``'s colour is mixed in with the weight
+    ``weight`` exp(-(d / sigma)^2), d the mean absolute difference of the two colours (grey
+    levels; step 6 of the module doc).  Returns ``(rgb (H, W, 3) uint8 holes filled,
+    covered)``."""
     h, w = rendered[0][1].shape
     best = np.full((h, w), np.inf, np.float32)
     best_group = np.full((h, w), np.iinfo(np.int32).max, np.int32)
+    winner = np.full((h, w), -1, np.int32)
     out = np.zeros((h, w, 3), np.float32)
-    for (col, cov, z), grp in zip(rendered, groups, strict=True):
+    for i, ((col, cov, z), grp) in enumerate(zip(rendered, groups, strict=True)):
         zz = np.where(cov, np.nan_to_num(z, nan=np.inf), np.inf)
         take = cov & ((grp < best_group) | ((grp == best_group) & (zz < best)))
         out[take] = col[take]
         best[take] = zz[take]
         best_group[take] = grp
+        winner[take] = i
+    if blend is not None and float(blend[2]) > 0:
+        source, into, weight, sigma, tol = blend
+        col_s, cov_s, z_s = rendered[source]
+        with np.errstate(invalid="ignore"):
+            both = (winner == into) & cov_s & (np.abs(z_s - best) <= float(tol) * best)
+        d = np.abs(col_s - out).mean(axis=2)
+        wt = np.where(both, float(weight) * np.exp(-((d / float(sigma)) ** 2)), 0.0)
+        out += wt[..., None].astype(np.float32) * (col_s - out)
     covered = best_group < np.iinfo(np.int32).max
     rgb = np.clip(np.rint(out), 0, 255).astype(np.uint8)
     return fill_holes(rgb, covered), covered
@@ -261,7 +291,9 @@ def predict_frame(a: Frame, b: Frame, K, pose, time_c: float, width: int, height
     layers.append(Layer(a.rgb, np.where(a_moving, np.nan, a.depth_z_m), a.K, a.cam_from_world))
     groups.append(1)
     rendered = [render_layer(lay, K, pose, width, height, method, p) for lay in layers]
-    rgb, covered = composite(rendered, groups)
+    # f(n - gap)'s colour mixed into f(n)'s static layer where both see one surface (step 6)
+    mix = (len(layers) - 1, 0, float(p["blend"]), float(p["blend_sigma"]), float(p["depth_tol"]))
+    rgb, covered = composite(rendered, groups, mix)
     if motions:
         whole = Layer(b.rgb, b.depth_z_m, b.K, b.cam_from_world)
         static_rgb, static_cov = composite([render_layer(whole, K, pose, width, height, method,

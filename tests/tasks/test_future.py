@@ -71,7 +71,37 @@ def test_a_static_scene_is_predicted_by_the_static_warp_up_to_resampling():
     inner = np.zeros((H, W), bool)
     inner[4:-4, 4:-12] = True  # the strip the camera's motion reveals at the right edge
     assert scores(pred.rgb, real, inner & pred.covered, 7)["psnr_db"] > 35.0
-    assert np.array_equal(pred.rgb, pred.static_rgb)
+    # f(n - 2) only fills what f(n) does not see: the static warp exactly
+    alone = predict_frame(a, b, K, camera(3), 3.0, W, H, "mpi", {**PARAMS, "blend": 0.0})
+    assert np.array_equal(alone.rgb, alone.static_rgb)
+    # mixed in where both see the wall: on noise-free frames there is nothing to average, and
+    # f(0)'s warp over three frames of motion resamples a little worse than f(2)'s over one
+    # (measured 45.99 against 46.28 dB)
+    blended = scores(pred.rgb, real, inner, 7)["psnr_db"]
+    assert blended > scores(alone.rgb, real, inner, 7)["psnr_db"] - 0.6
+
+
+def test_blending_two_noisy_frames_of_a_static_scene_halves_nearly_the_noise():
+    """Independent sensor noise of sigma 3 grey levels on f(0) and f(2): f(2) warped alone
+    carries all of its noise to the prediction, f(0) mixed in with weight w (at most
+    ``blend``) leaves (1 - w)^2 + w^2 of its variance, 0.55 at w = 0.35: 2.6 dB, where the
+    static warp's resampling error is small against the noise."""
+    rng = np.random.default_rng(3)
+
+    def noisy(t):
+        rgb, d, _ = trace(t, card_moves=False)
+        n = rng.normal(0.0, 3.0, rgb.shape)
+        return Frame(f"f{t:g}", np.clip(np.rint(rgb + n), 0, 255).astype(np.uint8), d, K,
+                     camera(t), float(t))  # fmt: skip
+
+    a, b = noisy(0), noisy(2)
+    real, _, _ = trace(3, card_moves=False)  # the noise-free truth: what is predicted
+    inner = np.zeros((H, W), bool)
+    inner[4:-4, 4:-12] = True
+    pred = predict_frame(a, b, K, camera(3), 3.0, W, H, "dibr", PARAMS)
+    gain = scores(pred.rgb, real, inner, 7)["psnr_db"] - scores(pred.static_rgb, real, inner,
+                                                                7)["psnr_db"]  # fmt: skip
+    assert 1.0 < gain < 3.0, gain
 
 
 def test_a_constant_velocity_card_is_extrapolated_to_its_true_position():
