@@ -6,7 +6,8 @@ published simulated-data figures (30.6 dB, SSIM 0.93) averaged over the sequence
 the static warp by 3 dB on the moving objects' pixels.  The margins below are for machine
 differences (float order, library builds), not for the method.  And the real static sequence
 ``livingroom1_micro`` with its depth camera and estimated trajectory: the prediction far ahead
-of repeating the last frame, and level with the static warp, as nothing there moves."""
+of repeating the last frame, and ahead of the static warp on most frames: nothing there moves,
+and f(n-2)'s colour, mixed in where both frames see one surface, averages resampling errors."""
 
 from __future__ import annotations
 
@@ -47,7 +48,7 @@ def test_the_dynamic_preset_predicts_the_next_frames_past_the_published_figures(
 
 
 @needs_data("livingroom1_micro")
-def test_livingroom_prediction_is_ahead_of_hold_and_level_with_the_static_warp(tmp_path):
+def test_livingroom_prediction_is_ahead_of_hold_and_of_the_static_warp(tmp_path):
     run_dir = tmp_path / "run"
     cli(
         "dataset=rgbd", f"dataset.path={DATA / 'livingroom1_micro'}", "~sfm", "future=mpi",
@@ -63,8 +64,13 @@ def test_livingroom_prediction_is_ahead_of_hold_and_level_with_the_static_warp(t
     assert m["future.frames"] == 9
     assert "future.moving.psnr_db" not in m  # nothing is known to move there
     # nothing moves, and the prediction finds (almost) nothing moving: it is the static warp,
-    # f(n-2) filling what f(n) does not see (measured: 1 false segment in 9 frames; 34.09
-    # against 34.09 dB, hold 24.76)
+    # f(n-2) filling what f(n) does not see and mixed in where the two agree (future.blend;
+    # measured: 1 false segment in 9 frames; 34.17 against 34.09 dB, hold 24.76; without the
+    # blend 34.09 against 34.09)
     assert m["future.segments"] <= 0.25
     assert m["future.psnr_db"] > m["future.hold.psnr_db"] + 5.0
-    assert m["future.psnr_db"] >= m["future.static.psnr_db"] - 0.05
+    assert m["future.psnr_db"] > m["future.static.psnr_db"] + 0.03
+    frames = [k[: -len(".static.psnr_db")] for k in m if k.endswith(".static.psnr_db")]
+    frames = [f for f in frames if f != "future"]
+    ahead = sum(m[f"{f}.psnr_db"] > m[f"{f}.static.psnr_db"] for f in frames)
+    assert len(frames) == 9 and ahead >= 7, ahead
