@@ -5,6 +5,7 @@ Usage (from the repository root)::
     .venv/bin/python benchmarks/array_views.py                        # 640 x 480
     .venv/bin/python benchmarks/array_views.py dataset.width=320 dataset.height=240
     .venv/bin/python benchmarks/array_views.py --out DIR --table-only    # a finished sweep
+    .venv/bin/python benchmarks/array_views.py --out DIR --table-only --also RUN_DIR ...
 
 Runs, as a user does, the sweep
 
@@ -25,8 +26,12 @@ same for every job; and the view-dependent part: the views and densify stages), 
 held-out cameras' PSNR and SSIM of the textured mesh (``evaluate=heldout``) and of DIBR
 from the chosen views' depth (``synthesize=dibr``): the table of METHODS.md's "Adaptive
 view selection for array cameras" (n, seconds, PSNR; published 4 views 8.1 s 26.40 dB, 7:
-26.8 s 26.93 dB, 11: 70.6 s 27.03 dB, 25: 373 s 26.97 dB).  The sweep's own
-``report.html`` holds the same table and its plots.
+26.8 s 26.93 dB, 11: 70.6 s 27.03 dB, 25: 373 s 26.97 dB).  And the textured mesh's PSNR
+over the pixels every job covers ("common"; ``--also``: more finished runs of the array,
+e.g. with another ``fuse.min_views``, whose covered pixels the common ones must be too): a
+job's own figure is over its own covered pixels, and a mesh that keeps less is scored on
+fewer, easier ones.  The sweep's own ``report.html`` holds the table without that column,
+and its plots.
 """
 
 from __future__ import annotations
@@ -36,6 +41,8 @@ import json
 import time
 from pathlib import Path
 
+import cv2
+import numpy as np
 from _sweep import run_pipeline, run_pipeline_sweep
 
 VIEW_STAGES = ("views", "densify")
@@ -66,11 +73,52 @@ def job_row(job: Path) -> dict:
     }
 
 
+UNCOVERED = (0, 0, 96)  # tasks.core.evaluation.side_by_side: an uncovered pixel's error colour
+
+
+def heldout_panels(job: Path) -> dict:
+    """``{view: (render, photo, covered)}`` from the job's heldout/<view>.png (render | photo |
+    error, uncovered pixels in the error third exactly UNCOVERED; a covered one is grey)."""
+    out = {}
+    for png in sorted((job / "heldout").glob("*.png")):
+        panel = cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB)
+        w = panel.shape[1] // 3
+        err = panel[:, 2 * w :]
+        covered = ~np.all(err == np.array(UNCOVERED, np.uint8), axis=2)
+        out[png.stem] = (panel[:, :w].astype(np.float64), panel[:, w : 2 * w].astype(np.float64),
+                         covered)  # fmt: skip
+    return out
+
+
+def common_pixel_psnr(jobs: list[Path]) -> tuple[list[float], float]:
+    """Each job's textured-mesh PSNR (mean over the held-out views, as heldout.psnr_db) over
+    the pixels that every job covers, and that common share of the images.  Each job's own
+    figure is over its own covered pixels, and a mesh that keeps less (fewer views, a
+    stricter fusion) is scored on fewer, easier pixels; on common pixels jobs compare alike."""
+    panels = [heldout_panels(j) for j in jobs]
+    views = sorted(set.intersection(*(set(p) for p in panels)))
+    if not views:
+        return [float("nan")] * len(jobs), float("nan")
+    common = {v: np.logical_and.reduce([p[v][2] for p in panels]) for v in views}
+    out = []
+    for p in panels:
+        dbs = []
+        for v in views:
+            render, photo, _ = p[v]
+            mse = float(np.mean((render[common[v]] - photo[common[v]]) ** 2))
+            dbs.append(10.0 * np.log10(255.0**2 / mse) if mse > 0 else float("inf"))
+        out.append(float(np.mean(dbs)))
+    return out, float(np.mean([common[v].mean() for v in views]))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=None, help="folder of the run folders")
     ap.add_argument("--table-only", action="store_true",
                     help="print the table of the finished sweep in --out, run nothing")  # fmt: skip
+    ap.add_argument("--also", nargs="*", default=[], type=Path,
+                    help="more finished run folders of the array (e.g. other fuse.min_views) "
+                         "for the common-pixel column")  # fmt: skip
     ap.add_argument("extra", nargs="*", help="more overrides, e.g. cache.root=/tmp/cache")
     args = ap.parse_args()
     out = Path(args.out or f"/tmp/array_views_{int(time.time())}")
@@ -94,8 +142,11 @@ def main() -> None:
         key=lambda d: int(d.name),
     )
     rows = [job_row(j) for j in jobs]
-    head = ["choice", "n", "views", "run s", "depth s", "mesh dB", "SSIM", "synth dB", "SSIM",
-            "coverage"]  # fmt: skip
+    common, share = common_pixel_psnr(jobs + list(args.also))
+    for r, c in zip(rows, common):
+        r["common_db"] = c
+    head = ["choice", "n", "views", "run s", "depth s", "mesh dB", "SSIM", "common", "synth dB",
+            "SSIM", "coverage"]  # fmt: skip
     print("\n+experiment=array views=array, 4 held-out cameras (run s: the compute seconds of")
     print("the job's tasks from the views on, its cost alone on an empty cache; depth s: the")
     print("views and densify stages; the renders and the rig's SfM are shared by every job)")
@@ -109,11 +160,17 @@ def main() -> None:
             f"{r['view_seconds']:.0f}",
             f"{r['mesh_db']:.2f}",
             f"{r['mesh_ssim']:.3f}",
+            f"{r['common_db']:.2f}",
             f"{r['synth_db']:.2f}",
             f"{r['synth_ssim']:.3f}",
             f"{r['coverage']:.3f}",
         ]
         print(" | ".join(f"{c:>8}" for c in cells))
+    print(f"common: the textured mesh's dB over the {share:.3f} of the held-out images that every")
+    print("job (and each --also run) covers")
+    for run, c in zip(args.also, common[len(jobs) :]):
+        overrides = (run / ".hydra" / "overrides.yaml").read_text().split()
+        print(f"  {' '.join(o for o in overrides if o != '-')}: common {c:.2f}")
     print(f"sweep report: {sweep / 'report.html'}")
 
 
