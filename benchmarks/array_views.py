@@ -45,6 +45,8 @@ import cv2
 import numpy as np
 from _sweep import run_pipeline, run_pipeline_sweep
 
+from tasks.core.evaluation import UNCOVERED_RGB, psnr_db
+
 VIEW_STAGES = ("views", "densify")
 # what every job shares whatever views it uses: the renders, the images and the calibrated
 # rig's SfM (points triangulated from the given poses, for the depth ranges)
@@ -73,18 +75,15 @@ def job_row(job: Path) -> dict:
     }
 
 
-UNCOVERED = (0, 0, 96)  # tasks.core.evaluation.side_by_side: an uncovered pixel's error colour
-
-
 def heldout_panels(job: Path) -> dict:
     """``{view: (render, photo, covered)}`` from the job's heldout/<view>.png (render | photo |
-    error, uncovered pixels in the error third exactly UNCOVERED; a covered one is grey)."""
+    error, uncovered pixels in the error third exactly UNCOVERED_RGB; a covered one grey)."""
     out = {}
     for png in sorted((job / "heldout").glob("*.png")):
         panel = cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB)
         w = panel.shape[1] // 3
         err = panel[:, 2 * w :]
-        covered = ~np.all(err == np.array(UNCOVERED, np.uint8), axis=2)
+        covered = ~np.all(err == np.array(UNCOVERED_RGB, np.uint8), axis=2)
         out[png.stem] = (panel[:, :w].astype(np.float64), panel[:, w : 2 * w].astype(np.float64),
                          covered)  # fmt: skip
     return out
@@ -100,14 +99,7 @@ def common_pixel_psnr(jobs: list[Path]) -> tuple[list[float], float]:
     if not views:
         return [float("nan")] * len(jobs), float("nan")
     common = {v: np.logical_and.reduce([p[v][2] for p in panels]) for v in views}
-    out = []
-    for p in panels:
-        dbs = []
-        for v in views:
-            render, photo, _ = p[v]
-            mse = float(np.mean((render[common[v]] - photo[common[v]]) ** 2))
-            dbs.append(10.0 * np.log10(255.0**2 / mse) if mse > 0 else float("inf"))
-        out.append(float(np.mean(dbs)))
+    out = [float(np.mean([psnr_db(p[v][0], p[v][1], common[v]) for v in views])) for p in panels]
     return out, float(np.mean([common[v].mean() for v in views]))
 
 

@@ -360,6 +360,19 @@ def score_against_ground_truth(
     )
 
 
+def psnr_db(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """10 log10(255^2 / MSE) of 8-bit images ``a`` and ``b`` ((H, W, 3)) over the RGB values
+    of the ``mask`` (H, W) pixels (all: None); inf where they are equal there."""
+    d = (np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2
+    mse = float(np.mean(d if mask is None else d[np.asarray(mask, bool)]))
+    return float("inf") if mse == 0 else float(10.0 * np.log10(255.0**2 / mse))
+
+
+# the error picture's colour of a pixel the render does not cover (side_by_side); a covered
+# pixel's error is grey, so the covered mask can be read back from the picture
+UNCOVERED_RGB = (0, 0, 96)
+
+
 def compare_images(
     render: np.ndarray, photo: np.ndarray, covered: np.ndarray, ssim_window: int = 7
 ) -> dict:
@@ -381,8 +394,7 @@ def compare_images(
     if n == 0:
         out.update(psnr_db=float("nan"), ssim=float("nan"))
         return out
-    mse = float(np.mean((r[covered] - ph[covered]) ** 2))
-    out["psnr_db"] = float("inf") if mse == 0 else float(10.0 * np.log10(255.0**2 / mse))
+    out["psnr_db"] = psnr_db(r, ph, covered)
     filled = np.where(covered[..., None], r, ph)
     _, smap = structural_similarity(
         ph, filled, channel_axis=2, data_range=255.0, win_size=int(ssim_window), full=True
@@ -398,5 +410,5 @@ def side_by_side(
     err = np.abs(render.astype(np.float32) - photo.astype(np.float32)).mean(axis=2) * gain
     err = np.clip(np.rint(err), 0, 255).astype(np.uint8)
     err_rgb = np.repeat(err[..., None], 3, axis=2)
-    err_rgb[~covered] = (0, 0, 96)
+    err_rgb[~covered] = UNCOVERED_RGB
     return np.concatenate([render, photo, err_rgb], axis=1)

@@ -357,11 +357,9 @@ def cost_volume(
                 pixel_cost(ref_feat, warped, gw, tr, out=cost, in_place=True)
                 cv2.boxFilter(cost, -1, (win, win), dst=every[i], normalize=True,
                               borderType=cv2.BORDER_REFLECT)  # fmt: skip
-            if len(every) == 2:  # the better of two (each corner of the 4 corners): the
-                # mean of one sorted plane took 0.14 of such a view's time
-                np.minimum(every[0], every[1], out=volume[k])
-            elif len(every) == 1:
-                volume[k] = every[0]
+            if half == 1:  # one or two neighbours (each corner of the 4 corners has two):
+                # the better one; the mean of one sorted plane took 0.14 of such a view's time
+                np.minimum(every[0], every[-1], out=volume[k])
             else:  # sorting networks: np.partition strides across planes
                 np.mean(lowest_sorted(every, half), axis=0, out=volume[k])
             if progress is not None:
