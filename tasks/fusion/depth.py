@@ -20,7 +20,15 @@ Fusion (hand-written numpy; ``method: numpy``): every valid depth pixel of view 
 point with the normal of its depth map; it is projected into every other depth map j and
 counts as agreeing with j when j's depth at that pixel is within ``max_rel_depth`` (relative)
 and j's normal within ``max_normal_deg``.  Points that ``min_views`` maps (itself included)
-agree on are kept, then merged per voxel (mean position, normal and colour); the voxel side is
+agree on are kept, and, with ``min_share`` > 0, that at least that share of the maps that see
+them agree on: the agreeing maps and those whose depth at the point's pixel lies beyond it (the
+point would float in their free space), not those that see a nearer surface there (it may be
+hidden from them).  A fixed ``min_views`` cannot tell a surface that many maps see from a
+shared error of a few neighbouring views (a camera array's neighbours, matched against
+overlapping neighbours, err alike near occluding edges): on the built-in array, all 25 views
+at ``min_views=2`` kept fragments floating in front of the background that most views see
+through; the share drops those and keeps what only a few views can see.  Kept points are then
+merged per voxel (mean position, normal and colour); the voxel side is
 ``voxel_px`` times the median pixel footprint (z / f) of the points, or ``voxel_size`` in model
 units when given.  ``method: colmap`` runs pycolmap's ``stereo_fusion`` (COLMAP's
 StereoFusion, CPU) on the same depth and normal maps instead, written with
@@ -64,6 +72,9 @@ log = logging.getLogger(__name__)
 DEFAULT_PARAMS: dict = {
     "method": "numpy",  # numpy (our fusion) | colmap (pycolmap.stereo_fusion)
     "min_views": 2,  # depth maps (the point's own included) that must agree
+    # ... and this share of the maps that see the point (agree, or hold a depth beyond it:
+    # it would float in their free space); 0: min_views alone
+    "min_share": 0.0,
     "max_rel_depth": 0.01,  # |z_j - z| / z for agreement
     "max_normal_deg": 30.0,  # angle between the two maps' normals for agreement
     "voxel_px": 1.0,  # voxel side in median pixel footprints (z / f) of the points
@@ -80,6 +91,7 @@ DEFAULT_PARAMS: dict = {
 FUSE_READS = (
     "method",
     "min_views",
+    "min_share",
     "max_rel_depth",
     "max_normal_deg",
     "voxel_px",
@@ -288,6 +300,9 @@ def fuse_depth_maps(
     rel_tol = float(p["max_rel_depth"])
     cos_max = np.cos(np.radians(float(p["max_normal_deg"])))
     min_views = int(p["min_views"])
+    min_share = float(p["min_share"])
+    if not 0.0 <= min_share <= 1.0:
+        raise InputError(f"fuse.min_share={min_share}: a share of the seeing maps, in [0, 1]")
     # the maps as stored (float32): gathered values are promoted exactly where they are used
     cams = [
         (
@@ -309,6 +324,7 @@ def fuse_depth_maps(
         X, nrm = X_all[inside], nrm_all[inside]
         has_normals = bool(np.any(nrm))
         count = np.ones(len(X), np.int32)
+        seeing = np.ones(len(X), np.int32)
         for j, (K, pose, D, N) in enumerate(cams):
             if j == i or len(X) == 0:
                 continue
@@ -323,11 +339,15 @@ def fuse_depth_maps(
             d = D[vi, ui].astype(np.float64)
             with np.errstate(invalid="ignore"):
                 agree = ok & (np.abs(d - z) <= rel_tol * z)
+                if min_share > 0.0:  # j sees the point: not hidden behind j's nearer surface
+                    seeing += ok & (d >= (1.0 - rel_tol) * z)
             if N.shape[:2] == D.shape and has_normals:
                 nj = N[vi, ui].astype(np.float64) @ np.ascontiguousarray(pose[:, :3])
                 agree &= np.einsum("ij,ij->i", nj, nrm) >= cos_max
             count += agree
         agreed = count >= min_views
+        if min_share > 0.0:
+            agreed &= count >= min_share * seeing
         sel = np.zeros(len(X_all), bool)
         sel[inside] = agreed
         kept.append((sel, count[agreed].astype(np.float32)))
@@ -448,7 +468,7 @@ def fuse_with_colmap(
     """pycolmap ``stereo_fusion`` on our depth / normal maps (COLMAP workspace in a temp dir).
 
     ``params``: ``min_views``, ``max_reproj_px``, ``max_rel_depth``, ``max_normal_deg`` and the
-    voxel of :func:`fuse_depth_maps`.
+    voxel of :func:`fuse_depth_maps`; ``min_share`` must be 0 (StereoFusion has no such test).
     """
     import cv2
     import pycolmap
@@ -456,6 +476,11 @@ def fuse_with_colmap(
     from tasks.core.geometry import k_to_colmap, pixels_to_colmap
 
     p = params
+    if float(p["min_share"]) > 0.0:
+        raise InputError(
+            f"fuse.min_share={p['min_share']} with fuse.method=colmap: COLMAP's StereoFusion "
+            "has no such test; use fuse.method=numpy or fuse.min_share=0"
+        )
     view_index = list(range(len(depth_maps))) if view_index is None else list(view_index)
     with tempfile.TemporaryDirectory(prefix="fuse_colmap_") as tmp:
         ws = Path(tmp)

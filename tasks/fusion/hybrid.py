@@ -485,6 +485,7 @@ def hybrid_fusion(
         voxel = float(p["aux_voxel_px"]) * foot
         aux_params = {
             "min_views": int(p["aux_min_views"]),
+            "min_share": 0.0,  # the MVS maps' free space is step 6's test
             "max_rel_depth": float(p["aux_max_rel_depth"]),
             "max_normal_deg": float(p["aux_max_normal_deg"]),
             "voxel_size": voxel,

@@ -95,6 +95,47 @@ def test_min_views_drops_what_only_one_map_sees():
     assert len(fuse.fuse_depth_maps(maps, colours, params_of(min_views=2)).points_xyz) == 0
 
 
+def _world_points(depth: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    from tasks.core.geometry import backproject_map
+
+    return backproject_map(np.asarray(depth, np.float64), K, pose)
+
+
+def test_min_share_drops_what_floats_in_the_free_space_of_the_maps_that_see_it():
+    """Two of five maps share an error (a patch 0.1 above the plane, as neighbouring views of
+    an array can); the three others see the plane through it.  min_views=2 keeps the patch;
+    min_share=0.5 drops it (2 of the 5 maps that see it agree).  A part of the plane that two
+    maps see and an occluder hides from the other three stays: a map that sees a nearer
+    surface there says nothing about the point."""
+    maps, colours, _ = views_of_plane(5)
+    for dm in maps[:2]:  # the shared error: the plane z = 0.1 over |x|, |y| < 0.05
+        up, _ = plane_depth(dm.cam_from_world, height=0.1)
+        X = _world_points(up, dm.cam_from_world)
+        patch = (np.abs(X[..., 0]) < 0.05) & (np.abs(X[..., 1]) < 0.05)
+        dm.depth_z_m[patch] = up[patch]
+    for dm in maps[2:]:  # an occluder, half way to the camera, over 0.1 < x < 0.2
+        X = _world_points(dm.depth_z_m, dm.cam_from_world)
+        hidden = (X[..., 0] > 0.1) & (X[..., 0] < 0.2) & (np.abs(X[..., 1]) < 0.05)
+        dm.depth_z_m[hidden] *= 0.5
+
+    def parts(cloud):
+        P = cloud.points_xyz
+        floating = (np.abs(P[:, 2] - 0.1) < 1e-3) & (np.abs(P[:, 0]) < 0.04)
+        behind = (np.abs(P[:, 2]) < 1e-3) & (P[:, 0] > 0.11) & (P[:, 0] < 0.19)
+        behind &= np.abs(P[:, 1]) < 0.04
+        return int(floating.sum()), int(behind.sum())
+
+    floating, behind = parts(fuse.fuse_depth_maps(maps, colours, params_of(min_views=2)))
+    assert floating > 100 and behind > 100
+    shared, occluded = parts(
+        fuse.fuse_depth_maps(maps, colours, params_of(min_views=2, min_share=0.5))
+    )
+    assert shared == 0
+    assert occluded > 0.9 * behind
+    with pytest.raises(InputError, match="min_share"):
+        fuse.fuse_depth_maps(maps, colours, params_of(min_share=1.5))
+
+
 def test_roi_and_voxel_size():
     maps, colours, _ = views_of_plane()
     roi = (
