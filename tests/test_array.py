@@ -352,6 +352,30 @@ def test_lr_check_drops_what_the_neighbours_contradict():
     ).all()
 
 
+def test_bad1_of_a_subset_takes_the_whole_arrays_grid_step():
+    """The disparity of densify.bad1 is f b / z with b one step of the whole grid, so that
+    the corners of the 5 x 5 grid (4 steps apart) and all 25 views score alike: a depth
+    error of 0.6 px at one step is 2.4 px at the corners' own spacing."""
+    from types import SimpleNamespace
+
+    poses = grid_poses()  # step 0.03 m
+    z0, step = 1.0, 0.03
+    dz = 1.0 / (1.0 / z0 - 0.6 / (F * step)) - z0  # 0.6 px of one-step disparity
+    gt = {rc: np.full((H, W), z0, np.float32) for rc in poses}
+    renders = [SimpleNamespace(name=f"v{r}{c}", K=K, cam_from_world=poses[(r, c)],
+                               depth_z_m=gt[(r, c)]) for r, c in poses]  # fmt: skip
+    corners = [(0, 0), (0, 4), (4, 0), (4, 4)]
+    maps = [DepthMap(f"v{r}{c}", gt[(r, c)] + dz, np.ones((H, W), np.float32), K=K,
+                     cam_from_world=poses[(r, c)], units="m") for r, c in corners]  # fmt: skip
+    model = SimpleNamespace(metric=True)
+    meta = SimpleNamespace(roi_min=None, roi_max=None)
+    whole = mb.depth_map_metrics(maps, maps, renders, model, meta, [r.name for r in renders])
+    assert whole["densify.step_m"] == pytest.approx(step)
+    assert whole["densify.bad1"] == 0.0 and whole["densify.mae_px"] == pytest.approx(0.6, rel=0.01)
+    own = mb.depth_map_metrics(maps, maps, renders, model, meta)  # the corners' own spacing
+    assert own["densify.step_m"] == pytest.approx(4 * step) and own["densify.bad1"] == 1.0
+
+
 # ----------------------------------------------------------------------------- end to end
 
 # Measured at 160 x 120 (the run below): densify.absrel 0.0121, bad1 6.4 %, coverage 94.5 %.

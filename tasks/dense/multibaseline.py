@@ -18,7 +18,8 @@ Writes, per used reference view ``<name>`` with neighbours
     * with ground truth (the built-in scenes), ``densify.metrics``: ``densify.absrel``,
       ``densify.bad1``, ``densify.coverage`` (and ``densify.raw.*`` before the check, per view
       ``densify.<view>.*``) over the ground-truth pixels inside the region of interest, the
-      disparity of bad1 taken with the baseline of one grid step.
+      disparity of bad1 taken with the baseline of one step of the whole grid (the views
+      not used included, so that subsets of one array score alike).
 
 The method: Okutomi and Kanade's multiple-baseline stereo (1993), the sum of matching costs
 over several baselines in inverse depth, for a 2D array (METHODS.md "Adaptive view selection
@@ -335,16 +336,21 @@ def depth_map_metrics(
     renders: Sequence,
     model: SparseModel,
     meta,
+    array: Sequence[str] | None = None,
 ) -> dict:
     """``densify.*`` of the checked maps and ``densify.raw.*`` of the raw ones against the
     renders' ground-truth depth, within the region of interest; the disparity of ``bad1``
-    with one grid step of the ground-truth cameras (:func:`grid_step`).  A model that is
-    not metric is scaled to the ground truth by the similarity of the camera centres."""
+    with one grid step (:func:`grid_step`) of the ground-truth cameras of ``array`` (the
+    names of the whole array's renders, the views not used included, so that subsets of one
+    array are scored alike; None: the renders of the maps).  A model that is not metric is
+    scaled to the ground truth by the similarity of the camera centres."""
     s = 1.0
     if not model.metric:
         s = model_to_world_similarity(model, meta)[0]
     by_name = {r.name: r for r in renders}
-    step = grid_step(camera_center(np.stack([np.asarray(r.cam_from_world) for r in renders])))
+    names = list(array) if array is not None else [dm.name for dm in depth_maps]
+    centres = [camera_center(np.asarray(by_name[n].cam_from_world)) for n in names if n in by_name]
+    step = grid_step(np.stack(centres))
     out: dict = {"densify.step_m": step, "densify.scale_to_gt": float(s)}
     for prefix, maps in (("densify", depth_maps), ("densify.raw", raw_maps)):
         rows = []
@@ -386,7 +392,7 @@ def depth_map_metrics(
 # Stage wiring
 # ------------------------------------------------------------------------------------------
 
-VERSION = {"depth": "1", "lrcheck": "1", "metrics": "1"}
+VERSION = {"depth": "1", "lrcheck": "1", "metrics": "2"}
 
 DEPTH_KEYS = (
     "max_steps",
@@ -467,7 +473,10 @@ def _lrcheck_task(params, depth: DepthMap, partners: list) -> DepthMap:
 
 @task("densify.metrics", version=VERSION["metrics"])
 def _metrics_task(params, depth_maps: list, raw: list, renders: list, model, meta) -> Metrics:
-    return Metrics(values=depth_map_metrics(depth_maps, raw, renders, model, meta))
+    """``renders``: those of the whole array (every registered view not held out), the grid
+    step of ``bad1``'s disparity being the array's, whichever subset the maps are of."""
+    array = [r.name for r in renders]
+    return Metrics(values=depth_map_metrics(depth_maps, raw, renders, model, meta, array))
 
 
 def plan_multibaseline(cfg: dict, g) -> DensifyOutput:
@@ -536,13 +545,15 @@ def plan_multibaseline(cfg: dict, g) -> DensifyOutput:
     )
     metrics = None
     ds = g.stage("dataset")
-    if ds.ground_truth and all(n in ds.renders for n in depth_nodes):
+    held = np.asarray(sel.held_out, bool) if len(sel.held_out) else np.zeros(len(sel.names), bool)
+    array = [n for n, r, h in zip(model.names, model.registered, held) if r and not h]
+    if ds.ground_truth and all(n in ds.renders for n in [*depth_nodes, *array]):
         metrics = g.task(
             _metrics_task,
             inputs={
                 "depth_maps": list(checked.values()),
                 "raw": list(depth_nodes.values()),
-                "renders": [ds.renders[n] for n in depth_nodes],
+                "renders": [ds.renders[n] for n in array],
                 "model": model_node,
                 "meta": g.stage("ingest").meta,
             },
