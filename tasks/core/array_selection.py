@@ -59,15 +59,16 @@ def grid_positions(names: Sequence[str], poses: np.ndarray) -> dict[str, tuple[i
     return out
 
 
-FIXED_COUNTS = (4, 7, 11)
+FIXED_COUNTS = (4, 5, 7, 11)
 
 
 def fixed_pattern(grid_rc: dict[str, tuple[int, int]], n: int) -> list[str]:
     """The fixed patterns of METHODS.md, for a grid of any size (the 5 x 5 array's positions
-    in brackets): 4, the corners; 7, the corners, the centre and the middle of the first and
-    last columns ([2, 0], [2, 4]); 11, the 3 x 3 pattern of the first, middle and last rows and
-    columns, and the middle row's quarter columns ([2, 1], [2, 3]); the grid's count, every
-    view.  InputError for any other n, or a pattern position without a view."""
+    in brackets): 4, the corners; 5, the corners and the centre ([2, 2]; not a published one);
+    7, the corners, the centre and the middle of the first and last columns ([2, 0], [2, 4]);
+    11, the 3 x 3 pattern of the first, middle and last rows and columns, and the middle row's
+    quarter columns ([2, 1], [2, 3]); the grid's count, every view.  InputError for any other
+    n, or a pattern position without a view."""
     rows = sorted({rc[0] for rc in grid_rc.values()})
     cols = sorted({rc[1] for rc in grid_rc.values()})
     if n == len(grid_rc):
@@ -77,6 +78,8 @@ def fixed_pattern(grid_rc: dict[str, tuple[int, int]], n: int) -> list[str]:
     corners = [(r0, c0), (r0, c1), (r1, c0), (r1, c1)]
     if n == 4:
         want = corners
+    elif n == 5:
+        want = [*corners, (rm, cm)]
     elif n == 7:
         want = [*corners, (rm, cm), (rm, c0), (rm, c1)]
     elif n == 11:

@@ -16,7 +16,8 @@ alone (the held-out views of ``views.holdout`` stay out, as with ``views=default
   from n views and from all of them is thus the synthesis error of the left-out views, which
   all-views results reproduce exactly;
 * ``fixed``: the published patterns (:func:`tasks.core.array_selection.fixed_pattern`): 4
-  corners; 7 (corners, centre, middle of the outer columns); 11; every view.
+  corners; 7 (corners, centre, middle of the outer columns); 11; every view; and 5 (corners
+  and centre), between the first two.
 
 The candidates are the registered, not held-out views of ``views.subset`` (all by default);
 their (row, column) on the grid comes from their poses
@@ -76,7 +77,7 @@ log = logging.getLogger(__name__)
 
 ARRAY_PARAMS: dict = {
     "choice": "adaptive",  # adaptive | fixed (module docstring)
-    # adaptive: at most this many views; fixed: the pattern of this many (4, 7, 11 or all)
+    # adaptive: at most this many views; fixed: the pattern of this many (4, 5, 7, 11 or all)
     "n": 9,
     "tol": 3.0,  # adaptive: stop once every left-out view is predicted within this (RMS, 0..255)
     "n_sources": 4,  # adaptive: a left-out view is synthesised from its nearest this many

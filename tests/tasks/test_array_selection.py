@@ -97,11 +97,12 @@ def test_fixed_patterns_of_the_5x5_grid():
     g = lambda *p: {f"grid_r{r}_c{c}" for r, c in p}  # noqa: E731
     corners = g((0, 0), (0, 4), (4, 0), (4, 4))
     assert set(fixed_pattern(rc, 4)) == corners
+    assert set(fixed_pattern(rc, 5)) == corners | g((2, 2))
     assert set(fixed_pattern(rc, 7)) == corners | g((2, 2), (2, 0), (2, 4))
     eleven = g(*[(r, c) for r in (0, 2, 4) for c in (0, 2, 4)], (2, 1), (2, 3))
     assert set(fixed_pattern(rc, 11)) == eleven and len(fixed_pattern(rc, 11)) == 11
     assert fixed_pattern(rc, 25) == sorted(rc)
-    with pytest.raises(InputError, match="4, 7, 11 or all 25"):
+    with pytest.raises(InputError, match="4, 5, 7, 11 or all 25"):
         fixed_pattern(rc, 9)
 
 
