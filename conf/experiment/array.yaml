@@ -23,6 +23,13 @@ defaults:
 sfm:
   method: spatial  # the rig's poses are known: each camera matched with its 10 nearest
 
+fuse:
+  # a point is kept where at least half the depth maps that see it agree: neighbouring grid
+  # views share their errors near occluding edges, and 2 of them agreeing on a fragment that
+  # the others see through kept it (all 25 views: held-out mesh 27.54 dB at min_share 0,
+  # 28.87 at 0.5; README "Camera arrays")
+  min_share: 0.5
+
 views:
   holdout: [between_0, between_1, outside_0, outside_1]
   n: 11
