@@ -6,6 +6,7 @@ Usage (from the repository root)::
     .venv/bin/python benchmarks/array_views.py dataset.width=320 dataset.height=240
     .venv/bin/python benchmarks/array_views.py --out DIR --table-only    # a finished sweep
     .venv/bin/python benchmarks/array_views.py --out DIR --table-only --also RUN_DIR ...
+    .venv/bin/python benchmarks/array_views.py --sweep MULTIRUN_DIR   # any finished sweep
 
 Runs, as a user does, the sweep
 
@@ -64,7 +65,7 @@ def job_row(job: Path) -> dict:
     cost = [float(t.get("compute_seconds") or 0.0) for t in tasks]
     return {
         "choice": "adaptive" if "views.choice=adaptive" in overrides else "fixed",
-        "n": next(o.split("=")[1] for o in overrides.split() if o.startswith("views.n=")),
+        "n": next((o.split("=")[1] for o in overrides.split() if o.startswith("views.n=")), "-"),
         "views": m.get("views.selected"),
         "seconds": sum(cost),
         "view_seconds": sum(c for t, c in zip(tasks, cost) if t.get("stage") in VIEW_STAGES),
@@ -112,11 +113,14 @@ def main() -> None:
     ap.add_argument("--also", nargs="*", default=[], type=Path,
                     help="more finished run folders of the array (e.g. other fuse.min_views) "
                          "for the common-pixel column")  # fmt: skip
+    ap.add_argument("--sweep", type=Path, default=None,
+                    help="a finished sweep's folder (its jobs 0, 1, ...: any python -m "
+                         "pipeline -m +experiment=array run): its table, run nothing")  # fmt: skip
     ap.add_argument("extra", nargs="*", help="more overrides, e.g. cache.root=/tmp/cache")
     args = ap.parse_args()
     out = Path(args.out or f"/tmp/array_views_{int(time.time())}")
-    sweep = out / "sweep"
-    if not args.table_only:
+    sweep = args.sweep if args.sweep is not None else out / "sweep"
+    if not args.table_only and args.sweep is None:
         # the renders and SfM first, so that no job's time holds them
         later = ["~densify", "~fuse", "~mesh", "~texture", "~evaluate", "~synthesize"]
         run_pipeline(["+experiment=array", *args.extra, *later, f"hydra.run.dir={out / 'renders'}"])
