@@ -369,10 +369,11 @@ def test_bad1_of_a_subset_takes_the_whole_arrays_grid_step():
                      cam_from_world=poses[(r, c)], units="m") for r, c in corners]  # fmt: skip
     model = SimpleNamespace(metric=True)
     meta = SimpleNamespace(roi_min=None, roi_max=None)
-    whole = mb.depth_map_metrics(maps, maps, renders, model, meta, [r.name for r in renders])
+    whole = mb.depth_map_metrics(maps, maps, renders, model, meta)
     assert whole["densify.step_m"] == pytest.approx(step)
     assert whole["densify.bad1"] == 0.0 and whole["densify.mae_px"] == pytest.approx(0.6, rel=0.01)
-    own = mb.depth_map_metrics(maps, maps, renders, model, meta)  # the corners' own spacing
+    mine = [r for r in renders if r.name in {dm.name for dm in maps}]
+    own = mb.depth_map_metrics(maps, maps, mine, model, meta)  # the corners' own spacing
     assert own["densify.step_m"] == pytest.approx(4 * step) and own["densify.bad1"] == 1.0
 
 

@@ -124,6 +124,7 @@ from tasks.core.multibaseline import (
 )
 from tasks.core.outputs import DensifyOutput
 from tasks.core.roi import roi_from_params, roi_params
+from tasks.core.selection import held_out_of
 from tasks.dense.planesweep import export_depth_images, normals_from_inverse_depth, view_inputs
 from tasks.dense.stereo import disparity_metrics
 
@@ -336,21 +337,18 @@ def depth_map_metrics(
     renders: Sequence,
     model: SparseModel,
     meta,
-    array: Sequence[str] | None = None,
 ) -> dict:
     """``densify.*`` of the checked maps and ``densify.raw.*`` of the raw ones against the
     renders' ground-truth depth, within the region of interest; the disparity of ``bad1``
-    with one grid step (:func:`grid_step`) of the ground-truth cameras of ``array`` (the
-    names of the whole array's renders, the views not used included, so that subsets of one
-    array are scored alike; None: the renders of the maps).  A model that is not metric is
-    scaled to the ground truth by the similarity of the camera centres."""
+    with one grid step (:func:`grid_step`) of the renders' cameras: give the whole array's
+    renders (the views not used included) so that subsets of one array are scored alike.  A
+    model that is not metric is scaled to the ground truth by the similarity of the camera
+    centres."""
     s = 1.0
     if not model.metric:
         s = model_to_world_similarity(model, meta)[0]
     by_name = {r.name: r for r in renders}
-    names = list(array) if array is not None else [dm.name for dm in depth_maps]
-    centres = [camera_center(np.asarray(by_name[n].cam_from_world)) for n in names if n in by_name]
-    step = grid_step(np.stack(centres))
+    step = grid_step(camera_center(np.stack([np.asarray(r.cam_from_world) for r in renders])))
     out: dict = {"densify.step_m": step, "densify.scale_to_gt": float(s)}
     for prefix, maps in (("densify", depth_maps), ("densify.raw", raw_maps)):
         rows = []
@@ -475,8 +473,7 @@ def _lrcheck_task(params, depth: DepthMap, partners: list) -> DepthMap:
 def _metrics_task(params, depth_maps: list, raw: list, renders: list, model, meta) -> Metrics:
     """``renders``: those of the whole array (every registered view not held out), the grid
     step of ``bad1``'s disparity being the array's, whichever subset the maps are of."""
-    array = [r.name for r in renders]
-    return Metrics(values=depth_map_metrics(depth_maps, raw, renders, model, meta, array))
+    return Metrics(values=depth_map_metrics(depth_maps, raw, renders, model, meta))
 
 
 def plan_multibaseline(cfg: dict, g) -> DensifyOutput:
@@ -545,7 +542,7 @@ def plan_multibaseline(cfg: dict, g) -> DensifyOutput:
     )
     metrics = None
     ds = g.stage("dataset")
-    held = np.asarray(sel.held_out, bool) if len(sel.held_out) else np.zeros(len(sel.names), bool)
+    held = held_out_of(sel)
     array = [n for n, r, h in zip(model.names, model.registered, held) if r and not h]
     if ds.ground_truth and all(n in ds.renders for n in [*depth_nodes, *array]):
         metrics = g.task(
