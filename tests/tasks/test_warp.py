@@ -221,3 +221,16 @@ def test_mpi_of_a_two_plane_scene_reproduces_the_target_view():
     out = warp.mpi([src], K, pose_at(target), W, H, n_planes=8)
     assert psnr(out.rgb, truth, out.covered) > 30.0
     assert not out.covered[row, right_edge + 2 : right_edge + 8].any()
+
+
+def test_nanmedian_axis0_is_numpys_nanmedian():
+    from tasks.core.warp import nanmedian_axis0
+
+    rng = np.random.default_rng(3)
+    for k in (1, 2, 5, 9):
+        a = rng.normal(size=(k, 4000)).astype(np.float32)
+        a[rng.random(a.shape) < 0.4] = np.nan
+        a[0, np.isnan(a).all(axis=0)] = 1.0
+        assert np.array_equal(nanmedian_axis0(a), np.nanmedian(a, axis=0))
+    # even counts: the mean of the middle two
+    assert nanmedian_axis0(np.array([[1.0], [4.0], [np.nan], [2.0], [8.0]]))[0] == 3.0
