@@ -192,6 +192,39 @@ def test_diagonal_neighbours_recover_the_plane_too():
     assert ok.mean() > 0.9 and np.median(rel) < 0.003
 
 
+def _hypotheses(ref_rgb, pose, nbs, **kw) -> tuple[int, np.ndarray]:
+    """The number of inverse-depth hypotheses one map took (from its progress lines), and
+    the map."""
+    lines = []
+    depth, _, _ = mb.multibaseline_depth(ref_rgb, K, pose, nbs, 0.5, 3.0, MB,
+                                         progress=lines.append, **kw)  # fmt: skip
+    return int(lines[-1].rsplit("/", 1)[1]), depth
+
+
+def test_a_subset_samples_the_arrays_inverse_depths():
+    """The hypotheses are spaced hypothesis_step_px = 0.5 px of one step of the whole array:
+    a corner of the 5-view subset, whose neighbours are 2.8 to 4 steps away, takes as many as
+    a corner of the full grid (largest baseline 2 steps, 1 px a hypothesis), 2 px of its own
+    widest pair; without the array's step (its nearest neighbour's baseline, the centre 2.8
+    steps away, taken for one step) it would take 2.6 times as many.  It still finds the
+    plane between hypotheses, less precisely on this smooth texture than the fine spacing
+    (median 1.1 % against 0.12 %, measured; on the built-in array's 5 views AbsRel 0.0054
+    against 0.0057: densify=multibaseline's docstring, "Subsets")."""
+    z0, step = 1.13, 0.03
+    poses = grid_poses(step=step)
+    ref_rgb, _ = plane_view(poses[(0, 0)], z0)
+    full = [(plane_view(poses[rc], z0)[0], K, poses[rc]) for rc in ((0, 1), (0, 2), (1, 0), (2, 0))]
+    sub = [(plane_view(poses[rc], z0)[0], K, poses[rc]) for rc in ((2, 2), (0, 4), (4, 0))]
+    n_full, _ = _hypotheses(ref_rgb, poses[(0, 0)], full, array_step=step)
+    n_sub, depth = _hypotheses(ref_rgb, poses[(0, 0)], sub, array_step=step)
+    n_own, _ = _hypotheses(ref_rgb, poses[(0, 0)], sub)
+    # (1 / 0.5 - 1 / 3) m^-1 x 200 px x 0.03 m / 0.5 px = 20 steps: 21 and one beyond each end
+    assert n_full == n_sub == 23
+    assert n_own == 60  # 56.6 steps, rounded up
+    ok = np.isfinite(depth)
+    assert ok.mean() > 0.9 and np.median(np.abs(depth[ok] / z0 - 1)) < 0.02
+
+
 def test_small_residual_rotations_are_warped_exactly():
     """SfM poses are rectified only up to small rotations: they are warped, not ignored."""
     z0 = 0.9
@@ -232,26 +265,31 @@ def test_neighbours_lie_along_rows_and_columns():
 
 def test_a_chosen_subset_finds_its_nearest_chosen_neighbours_however_far():
     """views=array hands densify a sparse subset: the 4 corners and the centre.  Each corner's
-    neighbours are the two corners along its row and column, 4 grid positions away (the
-    centre is on neither); the centre, on no corner's row or column, takes the nearest two
-    in any direction (min_neighbours), and none without that fallback."""
+    neighbours are the two corners along its row and column, 4 grid positions away, and, to
+    have min_neighbours = 3, the centre on its diagonal; the centre, on no corner's row or
+    column, takes the nearest three in any direction, and none without that fallback."""
     poses = grid_poses()
     names = [f"r{r}c{c}" for r, c in poses]
     used = np.array([n in {"r0c0", "r0c4", "r4c0", "r4c4", "r2c2"} for n in names])
     stack = np.stack(list(poses.values()))
     found = mb.array_neighbours(names, stack, used, MB)
-    assert {(n, s) for n, s, _ in found["r0c0"]} == {("r0c4", "right"), ("r4c0", "down")}
-    assert {(n, s) for n, s, _ in found["r4c4"]} == {("r4c0", "left"), ("r0c4", "up")}
+    assert MB["min_neighbours"] == 3
+    axial = mb.array_neighbours(names, stack, used, {**MB, "min_neighbours": 2})
+    assert {(n, s) for n, s, _ in axial["r0c0"]} == {("r0c4", "right"), ("r4c0", "down")}
+    assert {(n, s) for n, s, _ in axial["r4c4"]} == {("r4c0", "left"), ("r0c4", "up")}
+    assert [n for n, _, _ in found["r0c0"]] == ["r2c2", "r0c4", "r4c0"]  # nearest first
+    assert [n for n, _, _ in found["r4c4"]] == ["r2c2", "r4c0", "r0c4"]
     centre = found["r2c2"]
-    assert len(centre) == 2 and {n for n, _, _ in centre} <= {"r0c0", "r0c4", "r4c0", "r4c4"}
+    assert len(centre) == 3 and {n for n, _, _ in centre} <= {"r0c0", "r0c4", "r4c0", "r4c4"}
     assert not mb.array_neighbours(names, stack, used, {**MB, "min_neighbours": 0})["r2c2"]
     # the task accepts the diagonal pair it was planned with, not one beside row neighbours
     step = mb.grid_step(camera_center(stack[used]))
     pairs = [(n, poses[(int(n[1]), int(n[3]))]) for n, _, _ in centre]
     mb.check_neighbours("r2c2", poses[(2, 2)], pairs, step, MB)
+    given = [(n, poses[(int(n[1]), int(n[3]))]) for n in ("r0c4", "r4c0", "r4c4")]
+    mb.check_neighbours("r0c0", poses[(0, 0)], given, step, MB)  # 2 on its axes, 3 wanted
     with pytest.raises(InputError, match="not on a row or column of r0c0"):
-        given = [(n, poses[(int(n[1]), int(n[3]))]) for n in ("r0c4", "r4c0", "r4c4")]
-        mb.check_neighbours("r0c0", poses[(0, 0)], given, step, MB)
+        mb.check_neighbours("r0c0", poses[(0, 0)], given, step, {**MB, "min_neighbours": 2})
     # on the full grid, the nearest per side: the 4 adjacent views
     full = mb.array_neighbours(names, np.stack(list(poses.values())), np.ones(25, bool),
                                {**MB, "neighbours_per_side": 1})  # fmt: skip
@@ -339,11 +377,17 @@ def test_lr_check_drops_what_the_neighbours_contradict():
         )
 
     ref = dm("ref", poses[(2, 2)], z.copy())
-    ref.depth_z_m[:, :40] = 1.2  # wrong on the left: the partners see the plane at 1.0 there
+    # wrong on the left: the partners see the plane at 1.0 there, f b |1 - 1 / 1.6| = 2.25 px
+    # of disparity away at one step (f 200 px, b 0.03 m), more than lr_max_diff_px = 2
+    ref.depth_z_m[:, :40] = 1.6
     right, left = dm("right", poses[(2, 3)], z), dm("left", poses[(2, 1)], z)
+    assert MB["lr_max_diff_px"] == 2.0
     out = mb.lr_check(ref, [left, right], MB)
     kept = np.isfinite(out.depth_z_m)
     assert not kept[:, :40].any() and kept[:, 50:110].all()
+    # within a 2.5 px tolerance it agrees
+    loose = mb.lr_check(ref, [left, right], {**MB, "lr_max_diff_px": 2.5})
+    assert np.isfinite(loose.depth_z_m[:, 5:35]).all()
     assert out.method.endswith("+lrcheck")
     # one partner that agrees is enough (min_consistent = 1): the other may be occluded
     wrong = dm("wrong", poses[(2, 3)], np.full((H, W), 2.0, np.float32))

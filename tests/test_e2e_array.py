@@ -63,10 +63,10 @@ def test_dibr_of_the_held_out_cameras_beats_the_textured_mesh(array_runs):
     for v in HELD_OUT:
         assert (run_dir / "synthesize" / f"{v}.png").is_file()
         assert m[f"synth.{v}.psnr_db"] > 25.5  # measured 26.5 to 29.9
-    # measured 28.09 dB, SSIM 0.949, coverage 0.530 (the depth is clipped to the table's box)
+    # measured 28.72 dB, SSIM 0.953, coverage 0.541 (the depth is clipped to the table's box)
     assert m["synth.psnr_db"] >= 27.5 and m["synth.ssim"] >= 0.93
     assert 0.45 <= m["synth.coverage"] <= 0.7
-    assert m["synth.psnr_db"] > m["heldout.psnr_db"] + 0.5  # the mesh: 27.12 dB
+    assert m["synth.psnr_db"] > m["heldout.psnr_db"] + 0.5  # the mesh: 27.49 dB
 
 
 def test_mpi_and_rendered_depth_recompute_only_the_synthesis(array_runs):
@@ -84,7 +84,7 @@ def test_mpi_and_rendered_depth_recompute_only_the_synthesis(array_runs):
             f"\narray 160x120, {k}: {m[k]['synth.psnr_db']:.2f} dB SSIM {m[k]['synth.ssim']:.3f}"
             f" coverage {m[k]['synth.coverage']:.3f}"
         )
-    # measured: mpi 28.06 dB / 0.949 / 0.536; rendered depth: dibr 32.99 dB / 0.971 / 0.979,
+    # measured: mpi 28.60 dB / 0.953 / 0.552; rendered depth: dibr 32.99 dB / 0.971 / 0.979,
     # mpi 33.04 dB / 0.973 / 0.985
     assert m["mpi"]["synth.psnr_db"] >= 27.5 and m["mpi"]["synth.ssim"] >= 0.93
     for k in ("dibr_gt", "mpi_gt"):

@@ -40,7 +40,10 @@ MATCHING_DEFAULTS: dict = {
     "gradient_weight": 0.15,  # weight of the gradient terms of the pixel cost
     "truncate": 0.05,  # each term of the pixel cost is clipped at this (grey levels 0..1)
     "occlusion": "best_half",  # best_half | sides | all
-    "disparity_step_px": 1.0,  # hypothesis spacing in pixels of the largest baseline
+    # hypothesis spacing, pixels of disparity at one step of the array's grid (so that every
+    # subset of one array samples the same inverse depths: 1 px at the full 5 x 5 grid's
+    # largest baseline of 2 steps, 2 px at the 4 corners' 4 steps)
+    "hypothesis_step_px": 0.5,
     "max_hypotheses": 256,  # more would be needed: the spacing is widened to this many
     "subpixel": "equiangular",  # equiangular | parabola
     "min_uniqueness": 0.01,  # (c2 - c1) / c2 below this: no depth
@@ -241,8 +244,6 @@ class _Neighbour:
         self.K_ref_inv = np.linalg.inv(K_ref)
         self.feat = _features(gray_src)
         self.side = side_of(self.b)
-        # pixels moved per unit of inverse depth (the lateral baseline in pixels x depth)
-        self.px_per_rho = float(math.hypot(K_ref[0, 0] * self.b[0], K_ref[1, 1] * self.b[1]))
 
     def matrix(self, rho: float) -> np.ndarray:
         """(3, 3) reference pixel -> source pixel for the plane z = 1 / rho (reference frame)."""
@@ -291,16 +292,17 @@ def pixel_cost(ref: np.ndarray, warped: np.ndarray, gradient_weight: float, trun
     return cost
 
 
-def inverse_depths(near: float, far: float, px_per_rho_max: float, params) -> np.ndarray:
-    """(D,) inverse depths from 1/far up to 1/near, ``disparity_step_px`` apart at the
-    largest baseline (at most ``max_hypotheses``, at least 5), and one step beyond each end."""
+def inverse_depths(near: float, far: float, px_per_rho: float, params) -> np.ndarray:
+    """(D,) inverse depths from 1/far up to 1/near, ``hypothesis_step_px`` apart in the
+    disparity of ``px_per_rho`` (pixels per unit inverse depth: focal length x one grid step;
+    at most ``max_hypotheses``, at least 5), and one step beyond each end."""
     if not (np.isfinite(near) and np.isfinite(far)) or near <= 0 or far <= near:
         raise InputError(f"multibaseline: empty or invalid depth range [{near}, {far}]")
-    step_px = float(params["disparity_step_px"])
+    step_px = float(params["hypothesis_step_px"])
     if not step_px > 0:
-        raise InputError(f"densify.disparity_step_px={step_px}: expected > 0")
+        raise InputError(f"densify.hypothesis_step_px={step_px}: expected > 0")
     lo, hi = 1.0 / far, 1.0 / near
-    n = int(math.ceil((hi - lo) * px_per_rho_max / step_px)) + 1
+    n = int(math.ceil((hi - lo) * px_per_rho / step_px)) + 1
     n = max(min(n, int(params["max_hypotheses"]) - 2), 3)
     rho = np.linspace(lo, hi, n)
     step = rho[1] - rho[0]
@@ -432,11 +434,15 @@ def array_inverse_depth(
     roi=None,
     progress: Progress = None,
     names: Sequence[str] | None = None,
+    array_step: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Multi-baseline depth of one reference view of a rectified array (no normals).
 
     Arguments as :func:`tasks.dense.multibaseline.multibaseline_depth`; ``params`` needs
-    ``max_rotation_deg`` and the :data:`MATCHING_DEFAULTS` keys.  Returns ``(depth_z (H, W)
+    ``max_rotation_deg`` and the :data:`MATCHING_DEFAULTS` keys; ``array_step``: the grid
+    step of the whole array (model units, :func:`grid_step` of all its views, those not
+    used included), the baseline that ``hypothesis_step_px`` is measured at (None: the
+    nearest neighbour's lateral baseline, one step on a full grid).  Returns ``(depth_z (H, W)
     float32, NaN unknown; confidence (H, W) float32 in [0, 1]; inverse depth of the winner
     (H, W) float64; valid (H, W) bool)``.
     """
@@ -459,7 +465,14 @@ def array_inverse_depth(
                 f"{names[0]} is {w}x{h}"
             )
         nbs.append(_Neighbour(K_ref, pose_ref, K_s, pose_s, g, names[k + 1]))
-    rho = inverse_depths(float(near), float(far), max(nb.px_per_rho for nb in nbs), p)
+    if array_step is None:
+        array_step = min(math.hypot(nb.b[0], nb.b[1]) for nb in nbs)
+    if not (np.isfinite(array_step) and array_step > 0):
+        raise InputError(f"multibaseline: array grid step {array_step}: expected > 0")
+    K_ref = np.asarray(K_ref, np.float64)
+    rho = inverse_depths(
+        float(near), float(far), max(K_ref[0, 0], K_ref[1, 1]) * float(array_step), p
+    )
     ref_feat = _features(gray)
     volume = cost_volume(ref_feat, nbs, rho, p, progress)
     best, frac, uniq = winner(volume, str(p["subpixel"]))

@@ -38,7 +38,12 @@ for array cameras"):
    other's row and column) takes its nearest views in any direction up to that many: the
    warp below holds for any baseline b.
 2. Hypotheses: inverse depths rho uniform between 1 / far and 1 / near of the view's range,
-   spaced so that the largest neighbour baseline moves ``disparity_step_px`` per step.  For
+   spaced so that one grid step of the whole array moves ``hypothesis_step_px`` per step
+   (0.5: 1 px at the full grid's largest baseline of 2 steps).  The spacing is the array's,
+   not the used views': every subset samples the same depths, and a wide pair (the corners'
+   4 steps) moves 2 px per step, its sub-step fit placing the minimum between ("Subsets"
+   below: the 5 views' corners take 0.5 of the hypotheses and time they took at 1 px of
+   their widest pair, the mesh within 0.02 dB).  For
    neighbour n with centre ``b`` (reference frame) and a fronto-parallel plane at inverse
    depth rho, a reference pixel p maps to ``K_n R_n R_r^T (I - rho K_r b e3^T) K_r^-1 p``
    in n's image; for an exactly rectified array (one R, one K, b_z = 0) that is the shift
@@ -83,6 +88,23 @@ for array cameras"):
 8. Normals: the least-squares plane of the valid inverse depths in a ``normal_window`` box
    (masked window sums with ``cv2.filter2D``), to camera-frame normals by
    :func:`tasks.dense.planesweep.normals_from_inverse_depth`.
+
+Subsets (``views=array``).  A subset's views are far apart: the 4 corners and the centre are
+2.8 to 4 grid steps from each other.  Three defaults are set for them.  ``min_neighbours=3``:
+a corner matches its two axial corners and the centre on its diagonal, not the two alone,
+whose lower cost (best_half of two) was noisy.  ``lr_max_diff_px=2``: the check allows 2 px
+of the pair's disparity, 0.5 to 0.7 px at one grid step for the wide pairs.
+``hypothesis_step_px`` is the array's (step 2).  The first and the last leave the full
+grid's maps as they were (each of its views has 4 or more neighbours on its rows and
+columns, 2 steps at most); the 2 px check changes them little (``benchmarks/array_depth.py``:
+bad1 2.52 %, AbsRel 0.0114, as with 1 px).  Measured on the built-in array at 640 x 480,
+the fixed 5 views' textured mesh at the held-out cameras over the 0.349 of the images every
+run covers: 31.13 dB before, 31.45 with the 2 px check, 31.93 with the centre as third
+neighbour, 31.91 with the array's hypothesis spacing, against all 25 views' 31.93 (31.92
+with the 2 px check).  The array's spacing gave the 5 views' checked maps AbsRel 0.0054 and
+coverage 0.83, against 0.0057 and 0.80 at 1 px of the widest pair (a smooth synthetic
+texture loses more: tests/test_array.py).  In one cold sweep of the array
+(``benchmarks/array_views.py``) their depth took 6.2 s against all 25 views' 46.2 s.
 
 Hand-written (numpy / OpenCV primitives): the neighbour search, the hypotheses and warps, the
 cost and its aggregation, the sub-step fit and the uniqueness (steps 1-6) in
@@ -139,13 +161,13 @@ DEFAULT_PARAMS: dict = {
     "neighbours_per_side": 2,
     # a view with fewer neighbours on its rows and columns (a sparse subset: views=array) takes
     # its nearest other views in any direction up to this many
-    "min_neighbours": 2,
+    "min_neighbours": 3,
     "max_rotation_deg": 0.5,  # views rotated more than this relative to each other: InputError
     "max_off_axis": 0.1,  # a neighbour is on a row (column) when |b_y| (|b_x|) <= this * |b|
     # --- matching and validity (their meaning: tasks.core.multibaseline) ---------------
     **MATCHING_DEFAULTS,
     # --- left-right check (densify.lrcheck) -----------------------------------------------
-    "lr_max_diff_px": 1.0,  # disparity disagreement allowed, pixels of the pair's baseline
+    "lr_max_diff_px": 2.0,  # disparity disagreement allowed, pixels of the pair's baseline
     "min_consistent": 1,  # neighbours (nearest per side) that must agree
     # --- normals --------------------------------------------------------------------------
     "normal_window": 7,  # box of the inverse-depth plane fit, pixels (odd)
@@ -199,6 +221,7 @@ def multibaseline_depth(
     roi=None,
     progress: Progress = None,
     names: Sequence[str] | None = None,
+    array_step: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Depth, confidence and normals of one reference view of a rectified array.
 
@@ -208,7 +231,9 @@ def multibaseline_depth(
     ``(roi_from_model (3, 4), lo (3,), hi (3,))``; ``params``: the matching and validity
     values of :data:`DEFAULT_PARAMS` (all of them, e.g.
     ``pipeline.taskdef.defaults(MultibaselineDensifyConfig, window=9)``); ``names``: the
-    reference's and the neighbours' names, for messages.  Returns ``(depth_z (H, W) float32,
+    reference's and the neighbours' names, for messages; ``array_step``: the whole array's
+    grid step (model units), the baseline of ``hypothesis_step_px`` (None: the nearest
+    neighbour's).  Returns ``(depth_z (H, W) float32,
     NaN unknown; confidence (H, W) float32 in [0, 1]; normals_cam (H, W, 3) float32)``.
     InputError for no neighbours, views that are not rectified, a bad range or option.
     The matching: :func:`tasks.core.multibaseline.array_inverse_depth`.
@@ -217,7 +242,7 @@ def multibaseline_depth(
     if int(p["normal_window"]) % 2 != 1 or int(p["normal_window"]) < 3:
         raise InputError(f"densify.normal_window={p['normal_window']}: expected an odd size >= 3")
     depth, conf, rho_best, valid = array_inverse_depth(
-        ref_rgb, K_ref, pose_ref, neighbours, near, far, p, roi, progress, names
+        ref_rgb, K_ref, pose_ref, neighbours, near, far, p, roi, progress, names, array_step
     )
     a, gu, gv = plane_gradients(rho_best, valid, int(p["normal_window"]))
     fit = np.isfinite(a)
@@ -390,7 +415,7 @@ def depth_map_metrics(
 # Stage wiring
 # ------------------------------------------------------------------------------------------
 
-VERSION = {"depth": "1", "lrcheck": "1", "metrics": "2"}
+VERSION = {"depth": "2", "lrcheck": "1", "metrics": "2"}
 
 DEPTH_KEYS = (
     "max_steps",
@@ -402,7 +427,7 @@ DEPTH_KEYS = (
     "gradient_weight",
     "truncate",
     "occlusion",
-    "disparity_step_px",
+    "hypothesis_step_px",
     "max_hypotheses",
     "subpixel",
     "min_uniqueness",
@@ -427,8 +452,9 @@ def _depth_task(
     params, ref: ImageArtifact, neighbours: list, model: SparseModel, progress=None
 ) -> DepthMap:
     """One reference view's depth map; planner data: ``ref``, ``neighbours`` (names),
-    ``grid_step`` (model units), ``depth_min`` / ``depth_max`` (the view's z range) and the
-    selection's roi, if any."""
+    ``grid_step`` (the used views' grid step, model units: the unit of ``max_steps``),
+    ``array_step`` (the whole array's: the baseline of ``hypothesis_step_px``),
+    ``depth_min`` / ``depth_max`` (the view's z range) and the selection's roi, if any."""
     rgb, K, pose = view_inputs(model, ref)
     nbs = [view_inputs(model, im) for im in neighbours]
     check_neighbours(
@@ -450,6 +476,7 @@ def _depth_task(
         roi,
         progress,
         names=[ref.name] + [im.name for im in neighbours],
+        array_step=float(params["array_step"]),
     )
     return DepthMap(
         name=ref.name,
@@ -488,6 +515,12 @@ def plan_multibaseline(cfg: dict, g) -> DensifyOutput:
     poses = np.asarray(model.cam_from_world, np.float64)
     found = array_neighbours(list(model.names), poses, used, cfg)
     step = grid_step(camera_center(poses[used]))
+    # the whole array (every registered view not held out, the ones not used included): its
+    # grid step spaces the hypotheses, and its renders score bad1, alike for every subset
+    held = held_out_of(sel)
+    array = [n for n, r, h in zip(model.names, model.registered, held) if r and not h]
+    array_idx = [list(model.names).index(n) for n in array]
+    array_step = grid_step(camera_center(poses[array_idx])) if len(array_idx) > 1 else step
     index = {n: i for i, n in enumerate(sel.names)}
     per_view: dict[str, dict] = {}
     for name, nbs in found.items():
@@ -507,6 +540,7 @@ def plan_multibaseline(cfg: dict, g) -> DensifyOutput:
                 "ref": name,
                 "neighbours": names,
                 "grid_step": step,
+                "array_step": array_step,
                 "depth_min": near,
                 "depth_max": far,
             },
@@ -542,8 +576,6 @@ def plan_multibaseline(cfg: dict, g) -> DensifyOutput:
     )
     metrics = None
     ds = g.stage("dataset")
-    held = held_out_of(sel)
-    array = [n for n, r, h in zip(model.names, model.registered, held) if r and not h]
     if ds.ground_truth and all(n in ds.renders for n in [*depth_nodes, *array]):
         metrics = g.task(
             _metrics_task,
