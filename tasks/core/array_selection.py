@@ -10,10 +10,19 @@ view whose content the subset misses scores badly).
 
 :func:`choose_views` is greedy: it starts from the grid's four corners (the widest baselines
 a subset of four has; on a flat, fully visible scene they predict every other view), then
-adds the view predicted worst, until ``n_max`` views are chosen or every left-out view is
-predicted within ``tol`` grey levels RMS.  Only the chosen views' depth is needed (a left-out
-view is compared by its colour alone), so it asks for a view's depth once it chooses the view.
-Hand-written: no library chooses views this way; the synthesis is :mod:`tasks.core.warp`'s.
+adds one view per step until ``n_max`` views are chosen or every left-out view is predicted
+within ``tol`` grey levels RMS:
+
+* ``criterion=worst``: the view predicted worst (it adds what the chosen views miss most);
+* ``criterion=mean``: of the ``candidates`` left-out views farthest from the chosen ones
+  (:func:`farthest_first`), the one whose addition predicts the others best on average (the
+  distance minimised one view at a time; each candidate costs one synthesis of every other
+  left-out view).
+
+Only the chosen views' depth is needed (a left-out view is compared by its colour alone), so
+it asks for depth through ``sources_of`` for the chosen views and each subset tried (the
+caller decides what depth a subset gives its views).  Hand-written: no library chooses views
+this way; the synthesis is :mod:`tasks.core.warp`'s.
 """
 
 from __future__ import annotations
@@ -148,6 +157,19 @@ def prediction_error(
     return float(np.sqrt(sq.mean()))
 
 
+CRITERIA = ("mean", "worst")
+
+
+def farthest_first(chosen: Sequence[str], rest: Sequence[str], centres: dict, k: int) -> list[str]:
+    """The ``k`` of ``rest`` (0: all) farthest from their nearest ``chosen`` view (camera
+    centres ``centres``: name -> (3,)), farthest first, ties by name."""
+    C = np.stack([np.asarray(centres[c], np.float64) for c in chosen])
+    d = {n: float(np.min(np.linalg.norm(C - np.asarray(centres[n], np.float64), axis=1)))
+         for n in rest}  # fmt: skip
+    ranked = sorted(rest, key=lambda n: (-round(d[n], 9), n))
+    return ranked if k <= 0 else ranked[: int(k)]
+
+
 def choose_views(
     views: dict[str, Source],
     grid_rc: dict[str, tuple[int, int]],
@@ -156,26 +178,44 @@ def choose_views(
     depth_tol: float = 0.02,
     n_sources: int = 0,
     progress=None,
-    source_of=None,
+    sources_of=None,
+    criterion: str = "mean",
+    candidates: int = 0,
 ) -> tuple[list[str], list[dict]]:
     """Greedy adaptive choice (module doc).
 
     ``views``: every grid view's (coarse) colour, K and pose (a left-out view's depth is not
     read); ``grid_rc``: its (row, column) on the grid; ``n_sources``: each left-out view is
     synthesised from its nearest this many chosen views (0: all of them; the synthesis stage
-    takes 4); ``progress``: a callable given a line per step; ``source_of``: name -> the view
-    as a synthesis source with its depth, called once per view as it is chosen (None: the
-    view of ``views`` as it is, its depth given).  Returns ``(chosen names, history)``;
-    ``history[k]``: the chosen views after step k, the worst-predicted left-out view and its
-    error, the mean error, and every left-out view's error (``errors``).
+    takes 4); ``progress``: a callable given a line per step; ``sources_of``: a list of
+    names -> those views as synthesis sources with the depth that subset gives them (their
+    coarse depth matched among the subset alone: the result from those views), called for
+    the chosen views and for each candidate subset (None: the views of ``views`` as they
+    are, their depth given).  ``criterion``: ``mean``, add the candidate whose addition
+    predicts the left-out views best on average (the distance of the result from n views to
+    the result from all, minimised one view at a time); ``worst``, add the view the chosen
+    ones predict worst.  ``candidates``: with ``mean``, the views tried at each step are the
+    this many farthest from the chosen ones (0: every left-out view).  Returns ``(chosen
+    names, history)``; ``history[k]``: the chosen views after step k, the worst-predicted
+    left-out view and its error, the mean error, and every left-out view's error
+    (``errors``).
     """
     names = list(views)
     if n_max < 1:
         raise ValueError(f"{n_max=}: at least one view must be chosen")
-    if source_of is None:
-        source_of = views.__getitem__
+    if criterion not in CRITERIA:
+        raise InputError(f"views.criterion={criterion!r}: use one of {', '.join(CRITERIA)}")
+    if sources_of is None:
+        sources_of = lambda subset: [views[n] for n in subset]  # noqa: E731
+    centres = {n: camera_center(np.asarray(v.cam_from_world, np.float64)) for n, v in views.items()}
+
+    def errors_of(subset: list[str]) -> dict[str, float]:
+        srcs = sources_of(subset)
+        return {n: prediction_error(srcs, views[n], depth_tol, n_sources)
+                for n in names if n not in subset}  # fmt: skip
+
     chosen = [n for n in corner_views({n: grid_rc[n] for n in names})][: int(n_max)]
-    sources = {n: source_of(n) for n in chosen}
+    errors = errors_of(chosen)
     history = []
     while True:
         rest = [n for n in names if n not in chosen]
@@ -183,16 +223,24 @@ def choose_views(
             history.append({"chosen": list(chosen), "worst": None, "worst_error": 0.0,
                             "mean_error": 0.0})  # fmt: skip
             break
-        errors = {n: prediction_error([sources[c] for c in chosen], views[n], depth_tol,
-                                      n_sources) for n in rest}  # fmt: skip
         worst = max(rest, key=lambda n: (errors[n], n))
         history.append({"chosen": list(chosen), "worst": worst, "worst_error": errors[worst],
                         "mean_error": float(np.mean(list(errors.values()))),
                         "errors": {n: round(float(e), 3) for n, e in errors.items()}})  # fmt: skip
         if progress is not None:
-            progress(f"{len(chosen)} views chosen, worst {worst} {errors[worst]:.2f} RMS")
+            progress(f"{len(chosen)} views chosen, mean {history[-1]['mean_error']:.2f} RMS, "
+                     f"worst {worst} {errors[worst]:.2f}")  # fmt: skip
         if errors[worst] <= tol or len(chosen) >= n_max:
             break
-        chosen.append(worst)
-        sources[worst] = source_of(worst)
+        if criterion == "worst":
+            chosen.append(worst)
+            errors = errors_of(chosen)
+            continue
+        tried = {c: errors_of([*chosen, c]) for c in farthest_first(chosen, rest, centres,
+                                                                     candidates)}  # fmt: skip
+        best = min(tried, key=lambda c: (float(np.mean(list(tried[c].values()))), c))
+        history[-1]["tried"] = {c: round(float(np.mean(list(e.values()))), 3)
+                                for c, e in tried.items()}  # fmt: skip
+        chosen.append(best)
+        errors = tried[best]
     return chosen, history

@@ -7,14 +7,23 @@ subset is the chosen views, so that densify, fuse, mesh, texture and synthesize 
 alone (the held-out views of ``views.holdout`` stay out, as with ``views=default``):
 
 * ``adaptive``: ``views.choose`` runs :func:`tasks.core.array_selection.choose_views` on
-  every grid view at ``coarse_width`` pixels wide: from the grid's corners, add the view that
-  the chosen ones predict worst (DIBR from its ``n_sources`` nearest chosen views, RMS over
-  its pixels, grey levels) until ``n`` views are chosen or every left-out view is predicted
-  within ``tol``.  A chosen view's coarse depth is the multi-baseline matching of
-  :mod:`tasks.core.multibaseline` along its rows and columns (``coarse_max_steps`` grid steps
-  each way), computed in the task when the view is chosen.  The distance between the result
-  from n views and from all of them is thus the synthesis error of the left-out views, which
-  all-views results reproduce exactly;
+  every grid view at ``coarse_width`` pixels wide: from the grid's corners, add one view per
+  step until ``n`` views are chosen or every left-out view is predicted within ``tol`` (DIBR
+  from its ``n_sources`` nearest chosen views, RMS over its pixels, grey levels):
+  ``criterion=worst`` (the default) the view the chosen ones predict worst, ``mean`` the
+  candidate whose addition lowers the mean error most.  A chosen view's coarse depth is the
+  multi-baseline matching of :mod:`tasks.core.multibaseline`, with ``coarse_depth=grid``
+  (the default) against every grid view along its rows and columns within
+  ``coarse_max_steps`` grid steps, with ``subset`` against the subset's own views by the
+  densify stage's rules (the result those views alone give).  The distance between the
+  result from n views and from all of them is thus the synthesis error of the left-out
+  views, which all-views results reproduce exactly.
+
+  Measured on the built-in array at 640 x 480 (held-out cameras, textured mesh / DIBR dB):
+  for the preset's 11 views, ``worst`` with ``grid`` depth 29.61 / 31.03, ``worst`` with
+  ``subset`` depth 29.14 / 30.52, ``mean`` with ``subset`` depth at 120 px 28.79 / 30.04
+  (MPI 29.72).  For 5 views, ``mean`` with ``subset`` depth at 120 or 160 px adds the centre
+  (the fixed pattern of 5), the default adds grid_r1_c3 (README "Camera arrays");
 * ``fixed``: the published patterns (:func:`tasks.core.array_selection.fixed_pattern`): 4
   corners; 7 (corners, centre, middle of the outer columns); 11; every view; and 5 (corners
   and centre), between the first two.
@@ -60,12 +69,14 @@ from tasks.core.artifacts import (
     SparseModel,
     ViewSelection,
 )
+from tasks.core.geometry import camera_center
 from tasks.core.image import undistort_rgb, write_picture
 from tasks.core.multibaseline import (
     MATCHING_DEFAULTS,
     array_inverse_depth,
     array_neighbours,
     check_rectified,
+    grid_step,
 )
 from tasks.core.outputs import ViewsOutput
 from tasks.core.view_selection import DEFAULT_PARAMS as SELECTION_PARAMS
@@ -82,13 +93,24 @@ ARRAY_PARAMS: dict = {
     "tol": 3.0,  # adaptive: stop once every left-out view is predicted within this (RMS, 0..255)
     "n_sources": 4,  # adaptive: a left-out view is synthesised from its nearest this many
     "depth_tol": 0.02,  # adaptive: relative depth agreement of DIBR's visibility tests
+    # adaptive: add the view predicted worst (worst), or the candidate whose addition lowers
+    # the mean prediction error most (mean)
+    "criterion": "worst",
+    "candidates": 5,  # adaptive, mean: try the this many views farthest from the chosen ones
     "coarse_width": 160,  # adaptive: width of the coarse pass, pixels (the views' own if less)
-    "coarse_max_steps": 2,  # adaptive: coarse-pass neighbours up to this many grid steps away
+    # adaptive: a chosen view's coarse depth is matched with its neighbours in the whole grid
+    # (grid: every view along its rows and columns within coarse_max_steps grid steps), or in
+    # the chosen views alone (subset: densify=multibaseline's rules, the nearest 2 per side
+    # within coarse_max_steps of the subset's grid steps, or its nearest
+    # coarse_min_neighbours in any direction if fewer): the result of those views alone
+    "coarse_depth": "grid",
+    "coarse_max_steps": 2,
+    "coarse_min_neighbours": 3,
     "max_rotation_deg": 0.5,  # views rotated more than this relative to each other: InputError
 }
 CHOICES = ("adaptive", "fixed")
 
-VERSION = {"choose": "2", "pattern": "1", "select": "1", "metrics": "1"}
+VERSION = {"choose": "3", "pattern": "1", "select": "1", "metrics": "1"}
 
 ArrayViewsConfig = schema(
     "ArrayViewsConfig",
@@ -131,46 +153,95 @@ def _view_of(camera: dict, image: ImageArtifact):
     return undistort_rgb(np.asarray(image.rgb), K, dist), K, np.asarray(camera["cam_from_world"])
 
 
-CHOOSE_KEYS = ("choice", "n", "tol", "n_sources", "depth_tol", "coarse_width",
-               "coarse_max_steps", "max_rotation_deg")  # fmt: skip
+CHOOSE_KEYS = ("choice", "n", "tol", "n_sources", "depth_tol", "criterion", "candidates",
+               "coarse_width", "coarse_depth", "coarse_max_steps", "coarse_min_neighbours",
+               "max_rotation_deg")  # fmt: skip
+COARSE_DEPTHS = ("grid", "subset")
 
 
-def coarse_depth(name: str, views: dict, params) -> np.ndarray:
+def coarse_neighbours(subset: list[str], views: dict, params) -> dict[str, list[str]]:
+    """Each view of ``subset``'s neighbours on the coarse pass: with ``coarse_depth=grid``
+    every view of ``views`` along its rows and columns within ``coarse_max_steps`` grid steps;
+    with ``subset``, those of the subset by the rules of ``densify=multibaseline``
+    (:func:`tasks.core.multibaseline.array_neighbours` with ``coarse_max_steps``, 2 per side,
+    ``coarse_min_neighbours``).  InputError for a view with none."""
+    mode = str(params["coarse_depth"])
+    if mode not in COARSE_DEPTHS:
+        raise InputError(f"views.coarse_depth={mode!r}: use one of {', '.join(COARSE_DEPTHS)}")
+    names = list(views) if mode == "grid" else list(subset)
+    poses = np.stack([np.asarray(views[n].cam_from_world, np.float64) for n in names])
+    rules = {"neighbours_per_side": 0, "min_neighbours": 0}
+    if mode == "subset":
+        rules = {"neighbours_per_side": 2, "min_neighbours": params["coarse_min_neighbours"]}
+    found = array_neighbours(
+        names,
+        poses,
+        np.ones(len(names), bool),
+        {
+            "max_rotation_deg": params["max_rotation_deg"],
+            "max_off_axis": 0.1,
+            "max_steps": params["coarse_max_steps"],
+            **rules,
+        },
+    )
+    out = {n: [m for m, _, _ in found[n]] for n in subset}
+    lone = [n for n in subset if not out[n]]
+    if lone:
+        raise InputError(
+            f"views=array: {lone[0]} has no view to match with on the coarse pass within "
+            f"views.coarse_max_steps={params['coarse_max_steps']} grid steps "
+            f"(views.coarse_depth={mode})"
+        )
+    return out
+
+
+def coarse_depth(name: str, nbs: list[str], views: dict, params, array_step: float):
     """(h, w) float32 depth of grid view ``name`` on the coarse pass: the multi-baseline
-    matching of :mod:`tasks.core.multibaseline` over ``views`` (name -> its
-    :class:`~tasks.core.warp.Source` at the coarse width) of its neighbours
-    ``params["neighbours"][name]``, in its depth range ``params["ranges"][name]``."""
-    nbs = [str(n) for n in params["neighbours"][name]]
+    matching of :mod:`tasks.core.multibaseline` with the views ``nbs`` (``views``: name -> its
+    :class:`~tasks.core.warp.Source` at the coarse width), in its depth range
+    ``params["ranges"][name]``, hypotheses spaced by the array's grid step ``array_step``."""
     near, far = params["ranges"][name]
     p = {**params["matching"], "max_rotation_deg": params["max_rotation_deg"]}
     ref, *rest = ((v.rgb, v.K_image, v.cam_from_world) for v in (views[n] for n in [name, *nbs]))
     depth, _, _, _ = array_inverse_depth(*ref, rest, float(near), float(far), p,
-                                         names=[name, *nbs])  # fmt: skip
+                                         names=[name, *nbs], array_step=array_step)  # fmt: skip
     return depth
 
 
 @task("views.choose", version=VERSION["choose"], reads=CHOOSE_KEYS)
 def _choose_task(params, images: list) -> ArrayChoice:
     """The adaptive choice over the candidates, with its coarse pass; planner data: ``grid``,
-    ``cameras`` (name -> K, distortion and pose from the SfM model), ``neighbours`` (name ->
-    the views it is matched with on the coarse pass), ``ranges`` (name -> its depth range),
-    ``matching`` (the matching values).  A view's coarse depth is computed when it is chosen:
-    the others are compared by their colour alone (one task, not one per view, because
-    reading a stored image costs 0.02-0.05 s whatever its size: 25 coarse tasks reading
-    their 5 to 9 views each took 4.3 s, their matching 2 s)."""
+    ``cameras`` (name -> K, distortion and pose from the SfM model), ``ranges`` (name -> its
+    depth range), ``matching`` (the matching values).  A view's coarse depth
+    (:func:`coarse_neighbours`: from the whole grid, or from the subset tried) is computed
+    when a subset holding it is tried and kept per view and neighbours: one task, not one
+    per view, because reading a stored image costs 0.02-0.05 s whatever its size (25 coarse
+    tasks reading their 5 to 9 views each took 4.3 s, their matching 2 s)."""
     t0 = time.perf_counter()
     width = int(params["coarse_width"])
     if width < 16:
         raise InputError(f"views.coarse_width={width}: expected at least 16 pixels")
     cameras = params["cameras"]
-    views = {}  # colour, K and pose at the coarse width; the depth once a view is chosen
+    views = {}  # colour, K and pose at the coarse width; the depth comes per subset
     for im in images:
         rgb, K, pose = _view_of(cameras[im.name], im)
         rgb_c, K_c = coarse_view(rgb, K, width)
         views[im.name] = Source(im.name, rgb_c, K_c, np.zeros((0, 0), np.float32), K_c, pose)
+    array_step = grid_step(
+        camera_center(np.stack([np.asarray(v.cam_from_world, np.float64) for v in views.values()]))
+    )
+    depths: dict[tuple, Source] = {}  # (view, its neighbours) -> the view with that depth
 
-    def source_of(name: str) -> Source:
-        return replace(views[name], depth_z_m=coarse_depth(name, views, params))
+    def sources_of(subset: list[str]) -> list[Source]:
+        nbs = coarse_neighbours(subset, views, params)
+        out = []
+        for name in subset:
+            key = (name, tuple(nbs.get(name, ())))
+            if key not in depths:
+                d = coarse_depth(name, list(key[1]), views, params, array_step)
+                depths[key] = replace(views[name], depth_z_m=d)
+            out.append(depths[key])
+        return out
 
     grid_rc = {name: (int(r), int(c)) for name, r, c in params["grid"]}
     chosen, history = choose_views(
@@ -181,9 +252,12 @@ def _choose_task(params, images: list) -> ArrayChoice:
         depth_tol=float(params["depth_tol"]),
         n_sources=int(params["n_sources"]),
         progress=lambda line: log.info("views.choose: %s", line),
-        source_of=source_of,
+        sources_of=sources_of,
+        criterion=str(params["criterion"]),
+        candidates=int(params["candidates"]),
     )
     thumbnails = np.stack([views[name].rgb for name, _, _ in params["grid"]]).astype(np.uint8)
+    log.info("views.choose: %d coarse depth maps in %.2f s", len(depths), time.perf_counter() - t0)
     return ArrayChoice(
         choice="adaptive",
         chosen=chosen,
@@ -300,34 +374,20 @@ def plan_array_views(cfg: dict, g) -> ViewsOutput:
         choice_node = g.task(_pattern_task, params={"grid": grid}, exports=export_choice,
                              describes=f"{len(grid)} grid views")  # fmt: skip
     else:
-        found = array_neighbours(
-            list(model.names),
-            poses,
-            cand,
-            {
-                "max_rotation_deg": cfg["max_rotation_deg"],
-                "max_off_axis": 0.1,
-                "max_steps": cfg["coarse_max_steps"],
-            },
-        )
         index = {n: i for i, n in enumerate(sel.names)}
-        neighbours, ranges = {}, {}
+        ranges = {}
         for name, _, _ in grid:
-            nbs = [n for n, _, _ in found.get(name, [])]
             near, far = float(sel.depth_min_m[index[name]]), float(sel.depth_max_m[index[name]])
-            if not nbs or not (np.isfinite(near) and np.isfinite(far)):
+            if not (np.isfinite(near) and np.isfinite(far)):
                 raise InputError(
-                    f"views=array: view {name} has no neighbour along the array's rows or "
-                    f"columns within views.coarse_max_steps={cfg['coarse_max_steps']}, or no "
-                    "depth range (too few SfM points)"
+                    f"views=array: view {name} has no depth range (too few SfM points)"
                 )
-            neighbours[name], ranges[name] = nbs, [near, far]
+            ranges[name] = [near, far]
         choice_node = g.task(
             _choose_task,
             params={
                 "grid": grid,
                 "cameras": {n: _camera_data(model, n) for n, _, _ in grid},
-                "neighbours": neighbours,
                 "ranges": ranges,
                 "matching": MATCHING_DEFAULTS,
             },

@@ -9,6 +9,7 @@ from tasks.core.array_selection import (
     choose_views,
     coarse_view,
     corner_views,
+    farthest_first,
     fixed_pattern,
     grid_positions,
     prediction_error,
@@ -57,18 +58,46 @@ WINDOW = [
 
 def test_a_window_onto_the_background_needs_more_than_the_corners():
     """The corners see the wall but not what the other views see through the window: the
-    choice goes on, the view it adds first is the one predicted worst, and the views it adds
-    bring the worst prediction error down."""
+    choice goes on, the view it adds first (``criterion=worst``) is the one predicted worst,
+    and the views it adds bring the worst prediction error down."""
     views, rc = grid_views(WINDOW)
     flat_views, _ = grid_views([(2.0, -10, 10, -10, 10)])
     _, flat_history = choose_views(flat_views, rc, n_max=4, tol=0.0)
-    chosen, history = choose_views(views, rc, n_max=9, tol=2.0)
+    chosen, history = choose_views(views, rc, n_max=9, tol=2.0, criterion="worst")
     assert history[0]["worst_error"] > 5 * max(flat_history[0]["worst_error"], 0.2)
     assert len(chosen) > 4 and set(corner_views(rc)) <= set(chosen)
     assert chosen[4] == history[0]["worst"]
     # measured: worst 7.84 -> 4.03 grey levels RMS, mean 5.31 -> 3.34 with 9 views
     assert history[-1]["worst_error"] < 0.6 * history[0]["worst_error"]
     assert history[-1]["mean_error"] < 0.75 * history[0]["mean_error"]
+
+
+def test_the_mean_criterion_adds_the_view_that_lowers_the_mean_error_most():
+    """criterion=mean tries every left-out view (candidates=0) and adds the one whose
+    addition predicts the others best on average: its mean error is the least of all tried,
+    and no more than the worst-predicted view's addition gives (here less: the view predicted
+    worst only fixes itself)."""
+    views, rc = grid_views(WINDOW)
+    chosen, history = choose_views(views, rc, n_max=5, tol=0.0, criterion="mean")
+    tried = history[0]["tried"]
+    assert len(tried) == 21 and chosen[4] == min(tried, key=lambda c: (tried[c], c))
+    worst_first, worst_history = choose_views(views, rc, n_max=5, tol=0.0, criterion="worst")
+    assert worst_first[4] == history[0]["worst"] != chosen[4]
+    assert history[1]["mean_error"] == pytest.approx(tried[chosen[4]], abs=1e-3)
+    assert history[1]["mean_error"] < worst_history[1]["mean_error"]
+
+
+def test_candidates_are_the_views_farthest_from_the_chosen_ones():
+    views, rc = grid_views([(2.0, -10, 10, -10, 10)])
+    centres = {n: np.array([(c - 2) * STEP_M, (r - 2) * STEP_M, 0.0]) for n, (r, c) in rc.items()}
+    corners = corner_views(rc)
+    rest = [n for n in rc if n not in corners]
+    # the centre is 2.83 steps from its nearest corner, r1_c2 and its like 2.24, r0_c2 2
+    assert farthest_first(corners, rest, centres, 1) == ["grid_r2_c2"]
+    assert farthest_first(corners, rest, centres, 5) == [
+        "grid_r2_c2", "grid_r1_c2", "grid_r2_c1", "grid_r2_c3", "grid_r3_c2"
+    ]  # fmt: skip
+    assert len(farthest_first(corners, rest, centres, 0)) == 21
 
 
 def test_a_view_predicts_itself_and_a_far_corner_predicts_it_worse():
@@ -121,19 +150,48 @@ def test_coarse_view_keeps_pixel_centres():
     assert same is rgb and np.allclose(K3, K)
 
 
-def test_only_the_chosen_views_depth_is_asked_for():
-    """The choice reads a view's depth once it chooses the view (the coarse matching is the
-    cost), and a left-out view by its colour alone: the same choice as with every depth
-    given."""
+def test_depth_is_asked_for_the_chosen_views_and_each_subset_tried():
+    """The choice reads depth through ``sources_of`` for the chosen views and each candidate
+    subset (the chosen ones and one more: their depth is what that subset gives them), and a
+    left-out view by its colour alone: the same choice as with every depth given."""
     views, rc = grid_views(WINDOW)
     asked = []
 
-    def source_of(name):
-        asked.append(name)
-        return views[name]
+    def sources_of(subset):
+        asked.append(list(subset))
+        return [views[n] for n in subset]
 
     colour_only = {n: Source(v.name, v.rgb, v.K_image, np.zeros((0, 0), np.float32),
                                 v.K_depth, v.cam_from_world) for n, v in views.items()}  # fmt: skip
-    chosen, history = choose_views(colour_only, rc, n_max=7, tol=0.0, source_of=source_of)
-    assert asked == chosen and len(chosen) == 7
-    assert (chosen, history) == choose_views(views, rc, n_max=7, tol=0.0)
+    chosen, history = choose_views(colour_only, rc, n_max=6, tol=0.0, sources_of=sources_of,
+                                   candidates=3)  # fmt: skip
+    assert len(chosen) == 6
+    assert asked[0] == chosen[:4]
+    # per step: the 3 candidates, each the chosen views and one more
+    assert len(asked) == 1 + 2 * 3
+    for k, subset in enumerate(asked[1:]):
+        assert subset[:-1] == chosen[: 4 + k // 3] and subset[-1] not in subset[:-1]
+    assert (chosen, history) == choose_views(views, rc, n_max=6, tol=0.0, candidates=3)
+
+
+def test_coarse_depth_neighbours_from_the_grid_or_from_the_subset():
+    """views.coarse_depth=grid matches a chosen view with every grid view along its rows and
+    columns within coarse_max_steps; subset with the chosen views alone, by the densify
+    stage's rules (the axial ones, and the nearest others up to coarse_min_neighbours)."""
+    from tasks.sparse.array_views import ARRAY_PARAMS, coarse_neighbours
+
+    views, rc = grid_views([(2.0, -10, 10, -10, 10)])
+    corners = corner_views(rc)
+    p = {**ARRAY_PARAMS, "coarse_depth": "grid"}
+    assert ARRAY_PARAMS["coarse_depth"] == "grid" and ARRAY_PARAMS["coarse_max_steps"] == 2
+    grid = coarse_neighbours(corners, views, p)
+    assert set(grid) == set(corners)
+    assert set(grid["grid_r0_c0"]) == {"grid_r0_c1", "grid_r0_c2", "grid_r1_c0", "grid_r2_c0"}
+    sub = coarse_neighbours(corners, views, {**p, "coarse_depth": "subset"})
+    assert sub["grid_r0_c0"] == ["grid_r0_c4", "grid_r4_c0", "grid_r4_c4"]
+    five = coarse_neighbours([*corners, "grid_r2_c2"], views, {**p, "coarse_depth": "subset"})
+    assert five["grid_r0_c0"] == ["grid_r2_c2", "grid_r0_c4", "grid_r4_c0"]
+    with pytest.raises(InputError, match="grid_r0_c0 has no view to match with"):
+        coarse_neighbours(["grid_r0_c0"], views, {**p, "coarse_depth": "subset"})
+    with pytest.raises(InputError, match="views.coarse_depth='all'"):
+        coarse_neighbours(corners, views, {**p, "coarse_depth": "all"})
