@@ -68,7 +68,12 @@ def job_row(job: Path) -> dict:
         "n": next((o.split("=")[1] for o in overrides.split() if o.startswith("views.n=")), "-"),
         "views": m.get("views.selected"),
         "seconds": sum(cost),
-        "view_seconds": sum(c for t, c in zip(tasks, cost) if t.get("stage") in VIEW_STAGES),
+        # the method's own: the scores against ground truth (densify.metrics) are not part of it
+        "view_seconds": sum(
+            c
+            for t, c in zip(tasks, cost)
+            if t.get("stage") in VIEW_STAGES and t.get("task") != "densify.metrics"
+        ),
         "mesh_db": m.get("heldout.psnr_db"),
         "mesh_ssim": m.get("heldout.ssim"),
         "synth_db": m.get("synth.psnr_db"),
@@ -146,7 +151,8 @@ def main() -> None:
             "SSIM", "coverage"]  # fmt: skip
     print("\n+experiment=array views=array, 4 held-out cameras (run s: the compute seconds of")
     print("the job's tasks from the views on, its cost alone on an empty cache; depth s: the")
-    print("views and densify stages; the renders and the rig's SfM are shared by every job)")
+    print("views and densify stages without their scores against ground truth; the renders and")
+    print("the rig's SfM are shared by every job)")
     print(" | ".join(f"{h:>8}" for h in head))
     for r in rows:
         cells = [
