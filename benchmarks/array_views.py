@@ -16,9 +16,9 @@ Runs, as a user does, the sweep
 on one cache whose renders are made first (so that no job's time holds them): for each n the
 fixed pattern of n views (4 corners; 5: the corners and the centre; 7: the corners, the
 centre and the middle of the outer columns; 11; all 25) and the adaptive choice of at most n
-views (``views=array``: a coarse pass of every view's depth at 160 px wide, then from the
-corners the view worst predicted by DIBR until n views or every other view within
-``views.tol``).  Everything from the choice on
+views (``views=array``: a coarse pass of the views' depth at 160 px wide, then from the
+corners the view whose addition lowers the mean DIBR error of the others most, until n
+views or every other view within ``views.tol``).  Everything from the choice on
 (depth maps, fusion, Poisson, MRF texture, the held-out renders and syntheses) is computed
 for each job; what two jobs share is a cache hit, as in any sweep.
 

@@ -3,8 +3,8 @@ adaptively, multi-baseline depth, fusion, Poisson, MRF texture) with its 4 held-
 synthesised from the chosen views' colour and depth (``synthesize=dibr``, then
 ``synthesize=mpi`` and the rendered depth, each recomputing only the synthesis) and a novel
 camera path, at 160 x 120 so that CI can afford it.  At 640 x 480 the preset measured DIBR
-31.09 dB / SSIM 0.961 (coverage 0.52), MPI 30.86 dB / 0.955, the textured mesh 28.58 dB;
-with all 25 views DIBR 32.19 dB (README)."""
+30.55 dB / SSIM 0.955 (coverage 0.53), MPI 30.32 dB / 0.949, the textured mesh 29.19 dB;
+with all 25 views DIBR 32.16 dB (README)."""
 
 from __future__ import annotations
 
@@ -62,11 +62,11 @@ def test_dibr_of_the_held_out_cameras_beats_the_textured_mesh(array_runs):
     assert set(chosen[:4]) == corners and len(set(chosen)) == 11 == m["views.selected"]
     for v in HELD_OUT:
         assert (run_dir / "synthesize" / f"{v}.png").is_file()
-        assert m[f"synth.{v}.psnr_db"] > 25.5  # measured 26.5 to 29.9
-    # measured 28.72 dB, SSIM 0.953, coverage 0.541 (the depth is clipped to the table's box)
+        assert m[f"synth.{v}.psnr_db"] > 25.5  # measured 26.7 to 29.9
+    # measured 28.23 dB, SSIM 0.942, coverage 0.543 (the depth is clipped to the table's box)
     assert m["synth.psnr_db"] >= 27.5 and m["synth.ssim"] >= 0.93
     assert 0.45 <= m["synth.coverage"] <= 0.7
-    assert m["synth.psnr_db"] > m["heldout.psnr_db"] + 0.5  # the mesh: 27.49 dB
+    assert m["synth.psnr_db"] > m["heldout.psnr_db"] + 0.5  # the mesh: 26.86 dB
 
 
 def test_mpi_and_rendered_depth_recompute_only_the_synthesis(array_runs):
@@ -84,7 +84,7 @@ def test_mpi_and_rendered_depth_recompute_only_the_synthesis(array_runs):
             f"\narray 160x120, {k}: {m[k]['synth.psnr_db']:.2f} dB SSIM {m[k]['synth.ssim']:.3f}"
             f" coverage {m[k]['synth.coverage']:.3f}"
         )
-    # measured: mpi 28.60 dB / 0.953 / 0.552; rendered depth: dibr 32.99 dB / 0.971 / 0.979,
+    # measured: mpi 28.06 dB / 0.940 / 0.552; rendered depth: dibr 32.99 dB / 0.971 / 0.979,
     # mpi 33.04 dB / 0.973 / 0.985
     assert m["mpi"]["synth.psnr_db"] >= 27.5 and m["mpi"]["synth.ssim"] >= 0.93
     for k in ("dibr_gt", "mpi_gt"):

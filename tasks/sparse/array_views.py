@@ -10,20 +10,23 @@ alone (the held-out views of ``views.holdout`` stay out, as with ``views=default
   every grid view at ``coarse_width`` pixels wide: from the grid's corners, add one view per
   step until ``n`` views are chosen or every left-out view is predicted within ``tol`` (DIBR
   from its ``n_sources`` nearest chosen views, RMS over its pixels, grey levels):
-  ``criterion=worst`` (the default) the view the chosen ones predict worst, ``mean`` the
-  candidate whose addition lowers the mean error most.  A chosen view's coarse depth is the
-  multi-baseline matching of :mod:`tasks.core.multibaseline`, with ``coarse_depth=grid``
-  (the default) against every grid view along its rows and columns within
-  ``coarse_max_steps`` grid steps, with ``subset`` against the subset's own views by the
-  densify stage's rules (the result those views alone give).  The distance between the
-  result from n views and from all of them is thus the synthesis error of the left-out
-  views, which all-views results reproduce exactly.
+  ``criterion=mean`` (the default) the candidate, of the ``candidates`` farthest from the
+  chosen views, whose addition lowers the mean error most; ``worst`` the view the chosen
+  ones predict worst.  A chosen view's coarse depth is the multi-baseline matching of
+  :mod:`tasks.core.multibaseline`, with ``coarse_depth=grid`` (the default) against every
+  grid view along its rows and columns within ``coarse_max_steps`` grid steps, with
+  ``subset`` against the subset's own views by the densify stage's rules (the result those
+  views alone give).  The distance between the result from n views and from all of them is
+  thus the synthesis error of the left-out views, which all-views results reproduce exactly.
 
-  Measured on the built-in array at 640 x 480 (held-out cameras, textured mesh / DIBR dB):
-  for the preset's 11 views, ``worst`` with ``grid`` depth 29.61 / 31.03, ``worst`` with
-  ``subset`` depth 29.14 / 30.52, ``mean`` with ``subset`` depth at 120 px 28.79 / 30.04
-  (MPI 29.72).  For 5 views, ``mean`` with ``subset`` depth at 120 or 160 px adds the centre
-  (the fixed pattern of 5), the default adds grid_r1_c3 (README "Camera arrays");
+  Measured on the built-in array at 640 x 480, the textured mesh at the held-out cameras
+  over the pixels every run covers (README "Camera arrays"): ``mean`` came within 0.11 dB
+  of all 25 views, or above them, with 5, 7 and 11 views in two sweeps; ``worst`` 0.69,
+  0.11 and 0.26 dB below in one.  ``mean`` with ``subset`` depth added the centre for 5
+  views (0.2 dB below) and an edge-middle pattern for 7 (0.34 below), so the coarse depth
+  stays the grid's.  The mean's choice costs each step 5 candidates' syntheses of every
+  left-out view: 1.6 to 2.0 s for 5 views, 5.4 s for 11, against 0.6 and 1.4 s for the
+  worst;
 * ``fixed``: the published patterns (:func:`tasks.core.array_selection.fixed_pattern`): 4
   corners; 7 (corners, centre, middle of the outer columns); 11; every view; and 5 (corners
   and centre), between the first two.
@@ -93,9 +96,9 @@ ARRAY_PARAMS: dict = {
     "tol": 3.0,  # adaptive: stop once every left-out view is predicted within this (RMS, 0..255)
     "n_sources": 4,  # adaptive: a left-out view is synthesised from its nearest this many
     "depth_tol": 0.02,  # adaptive: relative depth agreement of DIBR's visibility tests
-    # adaptive: add the view predicted worst (worst), or the candidate whose addition lowers
-    # the mean prediction error most (mean)
-    "criterion": "worst",
+    # adaptive: add the candidate whose addition lowers the mean prediction error most
+    # (mean), or the view predicted worst (worst)
+    "criterion": "mean",
     "candidates": 5,  # adaptive, mean: try the this many views farthest from the chosen ones
     "coarse_width": 160,  # adaptive: width of the coarse pass, pixels (the views' own if less)
     # adaptive: a chosen view's coarse depth is matched with its neighbours in the whole grid
