@@ -188,17 +188,17 @@ def choose_views(
     read); ``grid_rc``: its (row, column) on the grid; ``n_sources``: each left-out view is
     synthesised from its nearest this many chosen views (0: all of them; the synthesis stage
     takes 4); ``progress``: a callable given a line per step; ``sources_of``: a list of
-    names -> those views as synthesis sources with the depth that subset gives them (their
-    coarse depth matched among the subset alone: the result from those views), called for
-    the chosen views and for each candidate subset (None: the views of ``views`` as they
-    are, their depth given).  ``criterion``: ``mean``, add the candidate whose addition
-    predicts the left-out views best on average (the distance of the result from n views to
-    the result from all, minimised one view at a time); ``worst``, add the view the chosen
-    ones predict worst.  ``candidates``: with ``mean``, the views tried at each step are the
-    this many farthest from the chosen ones (0: every left-out view).  Returns ``(chosen
-    names, history)``; ``history[k]``: the chosen views after step k, the worst-predicted
-    left-out view and its error, the mean error, and every left-out view's error
-    (``errors``).
+    names -> those views as synthesis sources with the depth the caller gives that subset
+    (``views=array``: their coarse depth against the whole grid, or matched among the subset
+    alone), called for the chosen views and for each candidate subset (None: the views of
+    ``views`` as they are, their depth given).  ``criterion``: ``mean``, add the candidate
+    whose addition predicts the left-out views best on average (the distance of the result
+    from n views to the result from all, minimised one view at a time); ``worst``, add the
+    view the chosen ones predict worst.  ``candidates``: with ``mean``, the views tried at
+    each step are the this many farthest from the chosen ones (0: every left-out view).
+    Returns ``(chosen names, history)``; ``history[k]``: the chosen views after step k, the
+    worst-predicted left-out view and its error, the mean error, every left-out view's
+    error (``errors``) and, with ``mean``, each candidate's mean error (``tried``).
     """
     names = list(views)
     if n_max < 1:
