@@ -180,6 +180,8 @@ NEEDS_DATA = {
 ALTERNATIVES = {
     "views.choice": "fixed",  # the base chooses adaptively
     "views.n": 7,  # a fixed pattern's count too
+    "views.criterion": "worst",
+    "views.coarse_depth": "subset",
     "views.roi": "none",  # the base (indoor) has the dataset's box: none drops it
     "evaluate.without_holdout": "skip",  # the base holds views out: skip changes nothing
     "dataset.extensions": [".png"],
