@@ -517,10 +517,9 @@ def plan_multibaseline(cfg: dict, g) -> DensifyOutput:
     step = grid_step(camera_center(poses[used]))
     # the whole array (every registered view not held out, the ones not used included): its
     # grid step spaces the hypotheses, and its renders score bad1, alike for every subset
-    held = held_out_of(sel)
-    array = [n for n, r, h in zip(model.names, model.registered, held) if r and not h]
-    array_idx = [list(model.names).index(n) for n in array]
-    array_step = grid_step(camera_center(poses[array_idx])) if len(array_idx) > 1 else step
+    in_array = np.asarray(model.registered, bool) & ~held_out_of(sel)
+    array = [n for n, a in zip(model.names, in_array) if a]
+    array_step = grid_step(camera_center(poses[in_array])) if len(array) > 1 else step
     index = {n: i for i, n in enumerate(sel.names)}
     per_view: dict[str, dict] = {}
     for name, nbs in found.items():

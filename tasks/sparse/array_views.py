@@ -234,9 +234,13 @@ def _choose_task(params, images: list) -> ArrayChoice:
         camera_center(np.stack([np.asarray(v.cam_from_world, np.float64) for v in views.values()]))
     )
     depths: dict[tuple, Source] = {}  # (view, its neighbours) -> the view with that depth
+    # the grid's neighbours are the same whatever the subset: found once (6 ms a search)
+    grid_nbs = None
+    if params["coarse_depth"] == "grid":
+        grid_nbs = coarse_neighbours(list(views), views, params)
 
     def sources_of(subset: list[str]) -> list[Source]:
-        nbs = coarse_neighbours(subset, views, params)
+        nbs = grid_nbs if grid_nbs is not None else coarse_neighbours(subset, views, params)
         out = []
         for name in subset:
             key = (name, tuple(nbs.get(name, ())))
