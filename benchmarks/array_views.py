@@ -147,8 +147,16 @@ def main() -> None:
     common, share = common_pixel_psnr(jobs + list(args.also))
     for r, c in zip(rows, common):
         r["common_db"] = c
-    head = ["choice", "n", "views", "run s", "depth s", "mesh dB", "SSIM", "common", "synth dB",
-            "SSIM", "coverage"]  # fmt: skip
+    # each job against all views over the pixels the two cover (the mask of the whole sweep
+    # moves with the jobs in it: these do not)
+    full = max(
+        range(len(rows)), key=lambda k: (rows[k]["views"] or 0, rows[k]["choice"] == "fixed")
+    )
+    for k, r in enumerate(rows):
+        (own, ref), _ = common_pixel_psnr([jobs[k], jobs[full]])
+        r["vs_all"] = own - ref
+    head = ["choice", "n", "views", "run s", "depth s", "mesh dB", "SSIM", "common", "vs all",
+            "synth dB", "SSIM", "coverage"]  # fmt: skip
     print("\n+experiment=array views=array, 4 held-out cameras (run s: the compute seconds of")
     print("the job's tasks from the views on, its cost alone on an empty cache; depth s: the")
     print("views and densify stages without their scores against ground truth; the renders and")
@@ -164,13 +172,15 @@ def main() -> None:
             f"{r['mesh_db']:.2f}",
             f"{r['mesh_ssim']:.3f}",
             f"{r['common_db']:.2f}",
+            f"{r['vs_all']:+.2f}",
             f"{r['synth_db']:.2f}",
             f"{r['synth_ssim']:.3f}",
             f"{r['coverage']:.3f}",
         ]
         print(" | ".join(f"{c:>8}" for c in cells))
     print(f"common: the textured mesh's dB over the {share:.3f} of the held-out images that every")
-    print("job (and each --also run) covers")
+    print("job (and each --also run) covers; vs all: the job's dB minus all views' over the")
+    print(f"pixels the two cover (all views: job {jobs[full].name})")
     for run, c in zip(args.also, common[len(jobs) :]):
         overrides = (run / ".hydra" / "overrides.yaml").read_text().split()
         print(f"  {' '.join(o for o in overrides if o != '-')}: common {c:.2f}")

@@ -495,21 +495,21 @@ def dibr(
     width: int,
     height: int,
     depth_tol: float = 0.02,
+    forward=None,
 ) -> Synthesised:
     """Depth-image-based rendering of the target camera from ``sources`` (module doc).  The
     colours are fetched and blended at the target pixels with a merged depth only (the
     others are holes whatever the sources hold): packed into rows when fewer than
-    :data:`PACK_BELOW` of them are (the same result either way)."""
+    :data:`PACK_BELOW` of them are (the same result either way).  ``forward``: a callable
+    (source) -> its :func:`forward_warp_depth` into this target, for a caller that keeps
+    them across syntheses of one target (None: computed here)."""
     if not sources:
         raise ValueError("dibr needs at least one source view")
-    warped = np.stack(
-        [
-            forward_warp_depth(
-                s.depth_z_m, s.K_depth, s.cam_from_world, K_dst, dst_cam_from_world, width, height
-            )  # fmt: skip
-            for s in sources
-        ]
-    )
+    if forward is None:
+        forward = lambda s: forward_warp_depth(  # noqa: E731
+            s.depth_z_m, s.K_depth, s.cam_from_world, K_dst, dst_cam_from_world, width, height
+        )
+    warped = np.stack([forward(s) for s in sources])
     zt = merge_depths(warped, depth_tol)
     # the known target pixels packed into rows of the image's width (remap takes images of
     # fewer than 2^15 columns), the last row padded with unknown depth; when most pixels are

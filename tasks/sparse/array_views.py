@@ -24,9 +24,10 @@ alone (the held-out views of ``views.holdout`` stay out, as with ``views=default
   of all 25 views, or above them, with 5, 7 and 11 views in two sweeps; ``worst`` 0.69,
   0.11 and 0.26 dB below in one.  ``mean`` with ``subset`` depth added the centre for 5
   views (0.2 dB below) and an edge-middle pattern for 7 (0.34 below), so the coarse depth
-  stays the grid's.  The mean's choice costs each step 5 candidates' syntheses of every
-  left-out view: 1.6 to 2.0 s for 5 views, 5.4 s for 11, against 0.6 and 1.4 s for the
-  worst;
+  stays the grid's.  The mean's choice costs each step up to 5 candidates' syntheses of every
+  left-out view whose nearest sources the candidate changes: 0.9 s for 5 views, 1.7 s for 7
+  and 2.1 s for 11 (``benchmarks/array_timing.py``; the 5 views' depth maps and checks take
+  4.1 s, all 25 views' 30 s);
 * ``fixed``: the published patterns (:func:`tasks.core.array_selection.fixed_pattern`): 4
   corners; 7 (corners, centre, middle of the outer columns); 11; every view; and 5 (corners
   and centre), between the first two.

@@ -195,3 +195,27 @@ def test_coarse_depth_neighbours_from_the_grid_or_from_the_subset():
         coarse_neighbours(["grid_r0_c0"], views, {**p, "coarse_depth": "subset"})
     with pytest.raises(InputError, match="views.coarse_depth='all'"):
         coarse_neighbours(corners, views, {**p, "coarse_depth": "all"})
+
+
+def test_kept_syntheses_give_the_errors_computed_afresh():
+    """The choice keeps each left-out view's error per set of sources it is synthesised from
+    (and each source's forward warp per view): every step's errors are those of a fresh
+    synthesis from the chosen views' nearest n_sources, also when the depth a view gets
+    depends on the subset (here: scaled by the subset's size, new sources each call)."""
+    views, rc = grid_views(WINDOW)
+
+    def sources_of(subset):
+        s = 1.0 + 0.01 * (len(subset) - 4)
+        return [Source(n, views[n].rgb, views[n].K_image, views[n].depth_z_m * s,
+                       views[n].K_depth, views[n].cam_from_world) for n in subset]  # fmt: skip
+
+    for of in (None, sources_of):
+        chosen, history = choose_views(views, rc, n_max=7, tol=0.0, n_sources=2,
+                                       sources_of=of, candidates=3)  # fmt: skip
+        assert len(chosen) == 7
+        for step in history[:-1]:
+            subset = step["chosen"]
+            srcs = (of or (lambda s: [views[n] for n in s]))(subset)
+            fresh = {n: round(prediction_error(srcs, views[n], 0.02, 2), 3)
+                     for n in views if n not in subset}  # fmt: skip
+            assert step["errors"] == fresh
