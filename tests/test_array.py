@@ -452,3 +452,17 @@ def test_array_multibaseline_end_to_end(tmp_path, tmp_path_factory):
     assert views == {f"grid_r{r}_c{c}" for r in range(5) for c in range(5)}
     rig = json.loads((run_dir / "ground_truth" / "array.json").read_text())
     assert rig["heldout_names"] == ["between_0", "between_1", "outside_0", "outside_1"]
+
+
+def test_the_default_window_follows_the_image_size():
+    """densify.window=0: 7 px at 640 x 480 (the measured default, auto_window's docstring),
+    5 px at 320 x 240 and below (the coarse pass of views=array at 160 px keeps 5), odd."""
+    from tasks.core.multibaseline import auto_window, window_of
+
+    assert auto_window(640, 480) == auto_window(480, 640) == 7
+    assert auto_window(320, 240) == auto_window(160, 120) == auto_window(32, 24) == 5
+    assert auto_window(1280, 960) == 13
+    assert all(auto_window(w, 3 * w // 4) % 2 == 1 for w in range(16, 4000, 37))
+    assert window_of({"window": 0}, 640, 480) == 7 and window_of({"window": 9}, 640, 480) == 9
+    with pytest.raises(InputError, match="odd"):
+        window_of({"window": 8}, 640, 480)

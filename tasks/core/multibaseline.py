@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 # The matching and validity values every caller passes (their meaning: the densify stage's
 # DEFAULT_PARAMS, which includes these).
 MATCHING_DEFAULTS: dict = {
-    "window": 0,  # side of the box of the window cost, pixels (odd); 0: auto_window (13 at 640)
+    "window": 0,  # side of the box of the window cost, pixels (odd); 0: auto_window (7 at 640)
     "gradient_weight": 0.15,  # weight of the gradient terms of the pixel cost
     "truncate": 0.05,  # each term of the pixel cost is clipped at this (grey levels 0..1)
     "occlusion": "best_half",  # best_half | sides | all
@@ -211,9 +211,16 @@ def _features(gray: np.ndarray) -> np.ndarray:
 
 
 def auto_window(width: int, height: int) -> int:
-    """The default window side: ``2 round(max(W, H) / 100) + 1``, at least 5 (13 px at 640 x
-    480, 7 at 320 x 240: about the same part of the scene at any image size)."""
-    return max(5, 2 * int(round(max(width, height) / 100)) + 1)
+    """The default window side: ``2 round(max(W, H) / 200) + 1``, at least 5 (7 px at 640 x
+    480, 5 at 320 x 240 and below: about the same part of the scene at any image size).
+
+    Measured on the built-in array at 640 x 480 (README "Camera arrays"; window 13, 9, 7, 5):
+    all 25 views' textured mesh at the held-out cameras 28.83, 30.01, 30.94, 31.56 dB, the
+    adaptive 5 views' 29.47, 30.64, 31.34, 31.65 dB; ``benchmarks/array_depth.py``'s bad1
+    2.52, 2.74, 3.13, 3.92 % and AbsRel 0.0114, 0.0093, 0.0085, 0.0080.  A smaller box follows the
+    surfaces' detail and depth edges more closely and errs more often by a pixel; 7 is
+    between (it was 13, sized for bad1 alone)."""
+    return max(5, 2 * int(round(max(width, height) / 200)) + 1)
 
 
 def window_of(params, width: int, height: int) -> int:

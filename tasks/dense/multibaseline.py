@@ -55,7 +55,7 @@ for array cameras"):
    truncate) + min(|dIy|, truncate))`` (grey level I in [0, 1] and its Sobel gradients:
    METHODS.md's window cost D = sum_W |I_L - I_R| with the horizontal gradient it names, and
    the vertical one for the columns' vertical shifts), summed over a ``window`` x ``window``
-   box (``cv2.boxFilter``; 0: :func:`auto_window`, 13 px at 640 x 480).  Samples outside a
+   box (``cv2.boxFilter``; 0: :func:`auto_window`, 7 px at 640 x 480).  Samples outside a
    neighbour's image cost the truncation maximum.
 4. Occlusion (``occlusion``).  A point near an occluding edge is hidden from the views on one
    side of it (a whole half-line of the array), while the views on the other side see it, so
@@ -68,10 +68,10 @@ for array cameras"):
      handling; Okutomi and Kanade's sum).
    Measured by ``benchmarks/array_depth.py`` on the built-in array at 640 x 480 (20
    reference views; bad1 / AbsRel after the left-right check, every pixel with ground
-   truth): best_half 2.5 % / 0.0114, sides 3.2 % / 0.0120, all 3.7 % / 0.0148.  best_half
-   wins because it keeps every unoccluded view: where only the right-hand views are
-   occluded it uses the left and both vertical sides, where ``sides`` drops a vertical side
-   for nothing.
+   truth; window 13): best_half 2.5 % / 0.0114, sides 3.2 % / 0.0120, all 3.7 % / 0.0148
+   (best_half at the default window 7: 3.1 % / 0.0085).  best_half wins because it keeps
+   every unoccluded view: where only the right-hand views are occluded it uses the left and
+   both vertical sides, where ``sides`` drops a vertical side for nothing.
 5. Winner-take-all over the hypotheses, sub-step position by the equiangular (V) fit that
    suits absolute-difference costs (Shimizu and Okutomi 2001) or a parabola (``subpixel``).
 6. Confidence and validity: uniqueness ``(c2 - c1) / c2`` of the best cost c1 against the
@@ -99,12 +99,13 @@ grid's maps as they were (each of its views has 4 or more neighbours on its rows
 columns, 2 steps at most); the 2 px check changes them little (``benchmarks/array_depth.py``:
 bad1 2.52 %, AbsRel 0.0114, as with 1 px).  Measured on the built-in array at 640 x 480,
 the fixed 5 views' textured mesh at the held-out cameras over the 0.349 of the images every
-run covers: 31.13 dB before, 31.45 with the 2 px check, 31.93 with the centre as third
-neighbour, 31.91 with the array's hypothesis spacing, against all 25 views' 31.93 (31.92
-with the 2 px check).  The array's spacing gave the 5 views' checked maps AbsRel 0.0054 and
-coverage 0.83, against 0.0057 and 0.80 at 1 px of the widest pair (a smooth synthetic
-texture loses more: tests/test_array.py).  In one cold sweep of the array
-(``benchmarks/array_views.py``) their depth took 6.2 s against all 25 views' 46.2 s.
+run covers (window 13, the default then): 31.13 dB before, 31.45 with the 2 px check,
+31.93 with the centre as third neighbour, 31.91 with the array's hypothesis spacing, against
+all 25 views' 31.93 (31.92 with the 2 px check).  The array's spacing gave the 5 views'
+checked maps AbsRel 0.0054 and coverage 0.83, against 0.0057 and 0.80 at 1 px of the widest
+pair (a smooth synthetic texture loses more: tests/test_array.py).  The window then went from
+13 to 7 px (:func:`tasks.core.multibaseline.auto_window`), which raised every subset's mesh
+and all 25 views' more (README "Camera arrays").
 
 Hand-written (numpy / OpenCV primitives): the neighbour search, the hypotheses and warps, the
 cost and its aggregation, the sub-step fit and the uniqueness (steps 1-6) in
@@ -415,7 +416,7 @@ def depth_map_metrics(
 # Stage wiring
 # ------------------------------------------------------------------------------------------
 
-VERSION = {"depth": "2", "lrcheck": "1", "metrics": "2"}
+VERSION = {"depth": "3", "lrcheck": "1", "metrics": "2"}
 
 DEPTH_KEYS = (
     "max_steps",

@@ -114,7 +114,7 @@ ARRAY_PARAMS: dict = {
 }
 CHOICES = ("adaptive", "fixed")
 
-VERSION = {"choose": "3", "pattern": "1", "select": "1", "metrics": "1"}
+VERSION = {"choose": "4", "pattern": "1", "select": "1", "metrics": "1"}
 
 ArrayViewsConfig = schema(
     "ArrayViewsConfig",
