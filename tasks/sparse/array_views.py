@@ -20,14 +20,15 @@ alone (the held-out views of ``views.holdout`` stay out, as with ``views=default
   thus the synthesis error of the left-out views, which all-views results reproduce exactly.
 
   Measured on the built-in array at 640 x 480, the textured mesh at the held-out cameras
-  over the pixels every run covers (README "Camera arrays"): ``mean`` came within 0.11 dB
-  of all 25 views, or above them, with 5, 7 and 11 views in two sweeps; ``worst`` 0.69,
-  0.11 and 0.26 dB below in one.  ``mean`` with ``subset`` depth added the centre for 5
-  views (0.2 dB below) and an edge-middle pattern for 7 (0.34 below), so the coarse depth
-  stays the grid's.  The mean's choice costs each step up to 5 candidates' syntheses of every
-  left-out view whose nearest sources the candidate changes: 0.9 s for 5 views, 1.7 s for 7
-  and 2.1 s for 11 (``benchmarks/array_timing.py``; the 5 views' depth maps and checks take
-  4.1 s, all 25 views' 30 s);
+  over the pixels every run covers (README "Camera arrays"): ``mean`` came 0.02 dB below
+  all 25 views with 5 views and 0.26 and 0.25 dB above them with 7 and 11 (0.07 below and
+  0.35 and 0.20 above on the pixels each and all 25 cover); with the earlier window of 13
+  px ``worst`` was 0.69, 0.11 and 0.26 dB below, and ``mean`` with ``subset`` depth added
+  the centre for 5 views (0.2 dB below) and an edge-middle pattern for 7 (0.34 below), so
+  the coarse depth stays the grid's.  The mean's choice costs each step up to 5
+  candidates' syntheses of every left-out view whose nearest sources the candidate
+  changes: 0.9 s for 5 views, 1.7 s for 7 and 2.1 s for 11 (``benchmarks/array_timing.py``;
+  the 5 views' depth maps and checks take 3.8 to 4.3 s, all 25 views' 31 s);
 * ``fixed``: the published patterns (:func:`tasks.core.array_selection.fixed_pattern`): 4
   corners; 7 (corners, centre, middle of the outer columns); 11; every view; and 5 (corners
   and centre), between the first two.
