@@ -35,8 +35,8 @@ import time
 from pathlib import Path
 
 from _sweep import run_pipeline
+from array_views import VIEW_STAGES, is_view_task
 
-VIEW_STAGES = ("views", "densify")
 LATER = ["~fuse", "~mesh", "~texture", "~evaluate", "~synthesize"]
 
 
@@ -45,9 +45,7 @@ def stage_seconds(run_dir: Path) -> tuple[float, int]:
     number of depth maps)."""
     run = json.loads((run_dir / "run.json").read_text())
     tasks = [t for t in run["tasks"] if t.get("stage") in VIEW_STAGES]
-    seconds = sum(
-        float(t.get("compute_seconds") or 0.0) for t in tasks if t.get("task") != "densify.metrics"
-    )
+    seconds = sum(float(t.get("compute_seconds") or 0.0) for t in tasks if is_view_task(t))
     if any(t.get("status") != "computed" for t in tasks):
         raise SystemExit(f"{run_dir}: a views or densify task was not computed (cache hit)")
     return seconds, sum(t.get("task") == "densify.multibaseline" for t in tasks)

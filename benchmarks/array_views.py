@@ -50,6 +50,14 @@ from _sweep import run_pipeline, run_pipeline_sweep
 from tasks.core.evaluation import UNCOVERED_RGB, psnr_db
 
 VIEW_STAGES = ("views", "densify")
+
+
+def is_view_task(t: dict) -> bool:
+    """Whether a run.json task is of the method's view-dependent part: the views and densify
+    stages, without the depth maps' scores against ground truth (densify.metrics)."""
+    return t.get("stage") in VIEW_STAGES and t.get("task") != "densify.metrics"
+
+
 # what every job shares whatever views it uses: the renders, the images and the calibrated
 # rig's SfM (points triangulated from the given poses, for the depth ranges)
 SHARED_STAGES = ("dataset", "ingest", "sfm")
@@ -68,12 +76,7 @@ def job_row(job: Path) -> dict:
         "n": next((o.split("=")[1] for o in overrides.split() if o.startswith("views.n=")), "-"),
         "views": m.get("views.selected"),
         "seconds": sum(cost),
-        # the method's own: the scores against ground truth (densify.metrics) are not part of it
-        "view_seconds": sum(
-            c
-            for t, c in zip(tasks, cost)
-            if t.get("stage") in VIEW_STAGES and t.get("task") != "densify.metrics"
-        ),
+        "view_seconds": sum(c for t, c in zip(tasks, cost) if is_view_task(t)),
         "mesh_db": m.get("heldout.psnr_db"),
         "mesh_ssim": m.get("heldout.ssim"),
         "synth_db": m.get("synth.psnr_db"),
