@@ -3,8 +3,8 @@ adaptively, multi-baseline depth, fusion, Poisson, MRF texture) with its 4 held-
 synthesised from the chosen views' colour and depth (``synthesize=dibr``, then
 ``synthesize=mpi`` and the rendered depth, each recomputing only the synthesis) and a novel
 camera path, at 160 x 120 so that CI can afford it.  At 640 x 480 the preset measured DIBR
-30.55 dB / SSIM 0.955 (coverage 0.53), MPI 30.32 dB / 0.949, the textured mesh 29.19 dB;
-with all 25 views DIBR 32.16 dB (README)."""
+31.36 dB / SSIM 0.965 (coverage 0.51), MPI 30.97 dB / 0.959, the textured mesh 31.00 dB;
+with all 25 views DIBR 32.71 dB (README)."""
 
 from __future__ import annotations
 
